@@ -1,0 +1,582 @@
+"""Tasks and offline datasets: the one module every algorithm file in algos/ shares.
+
+For a task name (protocol §2) and an optional dataset override it gives
+  - `load_dataset`: the offline transitions as numpy arrays, with train rewards, terminals and the
+    trajectory structure that Monte-Carlo returns need (`mc_returns`, Cal-QL, protocol §6);
+  - `make_env`: the training or evaluation env, with the task's reward transform, termination rule,
+    horizon and the mapping of the env's observation onto the dataset's layout;
+  - `episode_success`: the task's success metric for one episode.
+
+Dataset sources (`--dataset`): a Minari id (local cache, downloaded where the network allows), a
+D4RL-format `.hdf5` file, or comma-separated AWAC-format `.npy` files (adroit binary tasks).
+
+`python algos/data.py` lists the tasks, their default dataset and whether it is present locally.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ACTION_CLIP = 1.0 - 1e-5  # protocol §2: data actions are clipped before log-probabilities are taken
+
+
+class DatasetError(Exception):
+    """A dataset that is missing, unreadable or does not fit its task; the message says how to fix it."""
+
+
+# ---- tasks ----
+@dataclass(frozen=True)
+class Task:
+    name: str
+    domain: str  # "kitchen" | "antmaze" | "adroit" | "pointmaze"
+    env_id: str
+    horizon: int
+    default_dataset: str
+    maze: tuple[str, ...] = ()  # maze rows ("1" wall, "0" free, "r" start, "g" goal), maze tasks only
+    kitchen_tasks: tuple[str, ...] = ()
+
+    @property
+    def goal_task(self) -> bool:
+        return self.domain in ("antmaze", "pointmaze")
+
+    @property
+    def reward_scale_bias(self) -> tuple[float, float]:
+        """train reward = scale * raw + bias (protocol §2)."""
+        return {"kitchen": (1.0, -4.0), "adroit": (10.0, 5.0)}.get(self.domain, (10.0, -5.0))
+
+    @property
+    def sparse_negative_reward(self) -> float | None:
+        """The train reward of a step that is not a success, for sparse tasks (None: dense)."""
+        if self.domain == "kitchen":
+            return None
+        scale, bias = self.reward_scale_bias
+        return scale * (-1.0 if self.domain == "adroit" else 0.0) + bias
+
+    def train_reward(self, raw: np.ndarray) -> np.ndarray:
+        scale, bias = self.reward_scale_bias
+        return (scale * np.asarray(raw, dtype=np.float32) + bias).astype(np.float32)
+
+
+# Mazes in the row order of D4RL and gymnasium-robotics maps.py (row 0 at the top of the listing).
+LARGE_MAZE = (
+    "111111111111",
+    "1r0001000001",
+    "101101010101",
+    "100000010001",
+    "101111011101",
+    "100101000001",
+    "110101010111",
+    "100100010g01",
+    "111111111111",
+)
+ULTRA_MAZE = (  # protocol §7
+    "1111111111111111",
+    "1r00000010000001",
+    "1011101010110101",
+    "1011101000010101",
+    "1000101101110101",
+    "1010001000000001",
+    "1000100010111011",
+    "1010111010001011",
+    "1000000010100001",
+    "1101101000111101",
+    "11010010100000g1",
+    "1111111111111111",
+)
+POINT_UMAZE = ("11111", "1g001", "11101", "1r001", "11111")
+POINT_MEDIUM = (
+    "11111111",
+    "1r011001",
+    "10010001",
+    "11000111",
+    "10010001",
+    "10100101",
+    "100010g1",
+    "11111111",
+)
+POINT_LARGE = (
+    "111111111111",
+    "1r0001000001",
+    "101101010101",
+    "100000010001",
+    "101111011101",
+    "100101000001",
+    "110101010111",
+    "1001000100g1",
+    "111111111111",
+)
+
+_KITCHEN_MIXED = ("microwave", "kettle", "bottom burner", "light switch")
+_KITCHEN_PARTIAL = ("microwave", "kettle", "light switch", "slide cabinet")
+
+
+def _tasks() -> dict[str, Task]:
+    tasks = [
+        Task("kitchen-mixed", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/mixed-v2", kitchen_tasks=_KITCHEN_MIXED),
+        Task("kitchen-partial", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/partial-v2", kitchen_tasks=_KITCHEN_PARTIAL),
+        Task("kitchen-complete", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/complete-v2", kitchen_tasks=_KITCHEN_PARTIAL),
+        Task("antmaze-large-diverse", "antmaze", "AntMaze_Large-v4", 1000, "D4RL/antmaze/large-diverse-v1", maze=LARGE_MAZE),
+        Task("antmaze-large-play", "antmaze", "AntMaze_Large-v4", 1000, "D4RL/antmaze/large-play-v1", maze=LARGE_MAZE),
+        # No public Minari dataset: a D4RL-format hdf5 must be given with --dataset.
+        Task("antmaze-ultra-diverse", "antmaze", "AntMaze_Large-v4", 700, "antmaze-ultra-diverse-v0.hdf5", maze=ULTRA_MAZE),
+        Task("pen-binary", "adroit", "AdroitHandPenSparse-v1", 100, "generated/pen-binary-v0"),
+        Task("door-binary", "adroit", "AdroitHandDoorSparse-v1", 200, "generated/door-binary-v0"),
+        Task("relocate-binary", "adroit", "AdroitHandRelocateSparse-v1", 200, "generated/relocate-binary-v0"),
+        Task("pointmaze-umaze", "pointmaze", "PointMaze_UMaze-v3", 300, "generated/pointmaze-umaze-v0", maze=POINT_UMAZE),
+        Task("pointmaze-medium", "pointmaze", "PointMaze_Medium-v3", 600, "generated/pointmaze-medium-v0", maze=POINT_MEDIUM),
+        Task("pointmaze-large", "pointmaze", "PointMaze_Large-v3", 800, "generated/pointmaze-large-v0", maze=POINT_LARGE),
+    ]
+    return {t.name: t for t in tasks}
+
+
+TASKS = _tasks()
+
+
+def get_task(name: str) -> Task:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+# ---- environments ----
+def maze_cells(maze: tuple[str, ...], symbol: str) -> list[tuple[int, int]]:
+    return [(i, j) for i, row in enumerate(maze) for j, c in enumerate(row) if c == symbol]
+
+
+def maze_map(maze: tuple[str, ...]) -> list[list]:
+    """The gymnasium-robotics `maze_map` (ints for walls/free cells, "r"/"g" for start/goal)."""
+    return [[c if c in "rg" else int(c) for c in row] for row in maze]
+
+
+def d4rl_offset(task: Task) -> np.ndarray:
+    """(x, y) to add to a gymnasium-robotics position to get D4RL's maze frame (protocol §2).
+
+    D4RL puts cell (i, j) at ((j - j_r) * s, (i - i_r) * s); gymnasium-robotics, given the map with
+    its rows reversed, puts it at ((j + 1/2) s - W s / 2, (i + 1/2) s - H s / 2). The difference is
+    the constant s * ((W - 1) / 2 - j_r, (H - 1) / 2 - i_r), with s = 4 for the ant.
+    """
+    (i_r, j_r), = maze_cells(task.maze, "r")
+    height, width = len(task.maze), len(task.maze[0])
+    return 4.0 * np.array([(width - 1) / 2 - j_r, (height - 1) / 2 - i_r])
+
+
+def kitchen_goal_vector(task: Task) -> np.ndarray:
+    """D4RL's 30-d kitchen goal: the task elements' goal joint values at their qpos indices, else 0."""
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+    goal = np.zeros(30)
+    for element in task.kitchen_tasks:
+        goal[OBS_ELEMENT_INDICES[element]] = OBS_ELEMENT_GOALS[element]
+    return goal
+
+
+def map_observation(task: Task, layout: str, obs) -> np.ndarray:
+    """Map an env observation (or a Minari batch of them, [T, ...]) onto the dataset's layout.
+
+    layout "minari": the gymnasium-robotics observation flattened in a fixed order;
+    layout "d4rl":   the observation layout of the D4RL hdf5 files (kitchen 60-d, antmaze 29-d).
+    """
+    if task.domain == "adroit":
+        return np.asarray(obs, dtype=np.float32)
+    if task.domain == "kitchen":
+        state = np.asarray(obs["observation"])  # robot qpos 9, robot qvel 9, object qpos 21, object qvel 20
+        if layout == "minari":
+            return state.astype(np.float32)
+        goal = np.broadcast_to(kitchen_goal_vector(task), state.shape[:-1] + (30,))
+        return np.concatenate([state[..., :9], state[..., 18:39], goal], axis=-1).astype(np.float32)
+    body, xy, goal = (np.asarray(obs[k]) for k in ("observation", "achieved_goal", "desired_goal"))
+    if layout == "d4rl":  # antmaze: x, y (D4RL frame) then the 27 body values
+        return np.concatenate([xy + d4rl_offset(task), body], axis=-1).astype(np.float32)
+    if task.domain == "pointmaze":
+        return np.concatenate([body, goal], axis=-1).astype(np.float32)
+    return np.concatenate([body, xy, goal], axis=-1).astype(np.float32)
+
+
+def observation_dim(task: Task, layout: str) -> int:
+    return {
+        ("kitchen", "minari"): 59, ("kitchen", "d4rl"): 60,
+        ("antmaze", "minari"): 31, ("antmaze", "d4rl"): 29,
+        ("pointmaze", "minari"): 6,
+    }.get((task.domain, layout)) or {"AdroitHandPenSparse-v1": 45}.get(task.env_id, 39)
+
+
+def action_dim(task: Task) -> int:
+    return {"kitchen": 9, "antmaze": 8, "pointmaze": 2}.get(task.domain) or {
+        "AdroitHandPenSparse-v1": 24, "AdroitHandDoorSparse-v1": 28, "AdroitHandRelocateSparse-v1": 30}[task.env_id]
+
+
+def _gym():
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    return gym
+
+
+class TaskEnv:
+    """A gymnasium env with the task's rules on top (protocol §2).
+
+    step() returns the mapped float32 observation, the train reward (training env) or the raw reward
+    (evaluation env), `terminated` per the task's rule (success; kitchen: all 4 tasks solved now),
+    `truncated` at the task's horizon, and info["success"]: 0/1, or for kitchen the fraction of the 4
+    tasks solved now.
+    """
+
+    def __init__(self, task: Task, layout: str, train: bool, horizon: int | None = None):
+        gym = _gym()
+        kwargs: dict = {}
+        if task.domain == "kitchen":
+            kwargs = dict(tasks_to_complete=list(task.kitchen_tasks), remove_task_when_completed=False,
+                          terminate_on_tasks_completed=False)
+        elif task.goal_task:
+            # A D4RL-format file lives in D4RL's frame: build the maze with its rows reversed, so the
+            # two frames differ by a translation only (a y-flip would mirror the ant's body state).
+            rows = task.maze[::-1] if layout == "d4rl" else task.maze
+            kwargs = dict(maze_map=maze_map(rows), continuing_task=False, reward_type="sparse")
+        self.task, self.layout, self.train = task, layout, train
+        self.horizon = horizon or task.horizon
+        self.env = gym.make(task.env_id, max_episode_steps=self.horizon, disable_env_checker=True, **kwargs)
+        xml = getattr(self.env.unwrapped, "tmp_xml_file_path", None)
+        if xml and os.path.exists(xml):  # gymnasium-robotics leaves one maze xml per make in the temp dir
+            os.remove(xml)
+        self.observation_dim = observation_dim(task, layout)
+        self.action_dim = action_dim(task)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        obs, _ = self.env.reset(seed=seed)
+        if seed is not None:
+            self.env.action_space.seed(seed)
+        return map_observation(self.task, self.layout, obs)
+
+    def step(self, action: np.ndarray):
+        obs, reward, _, truncated, info = self.env.step(np.asarray(action, dtype=np.float64))
+        if self.task.domain == "kitchen":
+            raw = float(reward)  # number of the 4 tasks solved now
+            success = raw / 4.0
+            terminated = raw >= 4.0
+        else:
+            terminated = bool(info["success"])
+            success = float(terminated)
+            raw = success - 1.0 if self.task.domain == "adroit" else success
+        reward = float(self.task.train_reward(raw)) if self.train else raw
+        return map_observation(self.task, self.layout, obs), reward, terminated, bool(truncated), {"success": success}
+
+    def close(self):
+        self.env.close()
+
+
+def make_env(task_name: str, layout: str = "minari", *, train: bool = True, horizon: int | None = None) -> TaskEnv:
+    """The training env (train rewards) or, with train=False, the evaluation env (raw rewards)."""
+    return TaskEnv(get_task(task_name), layout, train, horizon)
+
+
+def episode_success(task_name: str, step_successes: list[float]) -> float:
+    """kitchen: tasks solved at the last step / 4; other tasks: 1 if any step succeeded."""
+    if not step_successes:
+        return 0.0
+    if get_task(task_name).domain == "kitchen":
+        return float(step_successes[-1])
+    return float(max(step_successes))
+
+
+# ---- offline data ----
+@dataclass
+class OfflineData:
+    """Offline transitions; N rows, float32 unless noted."""
+
+    observations: np.ndarray  # [N, obs_dim]
+    actions: np.ndarray  # [N, act_dim], clipped to ±ACTION_CLIP
+    rewards: np.ndarray  # [N] train reward (protocol §2)
+    next_observations: np.ndarray  # [N, obs_dim]
+    terminals: np.ndarray  # [N] 1.0 where the episode ended by success (never on a time limit)
+    trajectory_ends: np.ndarray  # [N] bool: last transition of a trajectory (MC returns stop here)
+    layout: str  # "minari" or "d4rl": how make_env must map observations
+    source: str
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    def success_fraction(self) -> float:
+        """Fraction of trajectories that end in a success step."""
+        return float(self.terminals[self.trajectory_ends].mean()) if len(self) else 0.0
+
+
+def mc_returns(rewards: np.ndarray, trajectory_ends: np.ndarray, gamma: float,
+               sparse_negative_reward: float | None = None) -> np.ndarray:
+    """Discounted return-to-go of each step within its trajectory, no bootstrap (Cal-QL, protocol §6).
+
+    A sparse-reward trajectory that never succeeds (every reward equals `sparse_negative_reward`)
+    gets r_neg / (1 - gamma) at every step, the value of failing forever.
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    ends = np.asarray(trajectory_ends, dtype=bool).copy()
+    if len(ends):
+        ends[-1] = True
+    returns = np.zeros_like(rewards)
+    end_idx = np.flatnonzero(ends)
+    start = 0
+    for end in end_idx:
+        segment = rewards[start:end + 1]
+        if sparse_negative_reward is not None and np.all(segment == sparse_negative_reward):
+            returns[start:end + 1] = sparse_negative_reward / (1.0 - gamma)
+        else:
+            acc = 0.0
+            for t in range(end, start - 1, -1):
+                acc = rewards[t] + gamma * acc
+                returns[t] = acc
+        start = end + 1
+    return returns.astype(np.float32)
+
+
+def minari_root() -> Path:
+    return Path(os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets")
+
+
+def dataset_present(task: Task, dataset: str | None = None) -> bool:
+    dataset = dataset or task.default_dataset
+    if dataset.endswith((".hdf5", ".h5", ".npy")) or ".npy," in dataset:
+        return all(Path(p).exists() for p in dataset.split(","))
+    return (minari_root() / dataset / "data").exists()
+
+
+def _network_reachable(host: str = "huggingface.co", timeout: float = 3.0) -> bool:
+    try:
+        socket.create_connection((host, 443), timeout=timeout).close()
+        return True
+    except OSError:
+        return False
+
+
+def _missing_minari_message(task: Task, dataset_id: str, why: str) -> str:
+    generated = dataset_id.startswith("generated/")
+    lines = [f"Minari dataset {dataset_id!r} for task {task.name!r} is not in the local cache ({minari_root()}): {why}."]
+    if generated:
+        lines.append(f"  build it here:                python algos/make_dataset.py {task.name}")
+    else:
+        lines.append(f"  download it on a networked machine: minari download {dataset_id}")
+        lines.append(f"  (then copy {minari_root() / dataset_id} into this machine's cache, or set MINARI_DATASETS_PATH)")
+    lines.append("  or give a local file:         --dataset PATH.hdf5 (D4RL format)"
+                 + (" or --dataset demos.npy,bc.npy (AWAC format)" if task.domain == "adroit" else ""))
+    if not generated and task.domain in ("adroit", "pointmaze"):
+        lines.append(f"  or build one here:            python algos/make_dataset.py {task.name}")
+    return "\n".join(lines)
+
+
+def load_dataset(task_name: str, dataset: str | None = None) -> OfflineData:
+    """The task's offline data from `dataset` (Minari id, .hdf5 path, or .npy paths; default per task)."""
+    task = get_task(task_name)
+    dataset = dataset or task.default_dataset
+    if dataset.endswith(".npy") or ".npy," in dataset:
+        if task.domain != "adroit":
+            raise DatasetError(f"AWAC-format .npy files are for the adroit binary tasks, not {task.name!r}")
+        data = _load_awac(task, dataset.split(","))
+    elif dataset.endswith((".hdf5", ".h5")):
+        data = _load_d4rl_hdf5(task, dataset)
+    else:
+        data = _load_minari(task, dataset)
+    _check_fits(task, data)
+    return data
+
+
+def _load_minari(task: Task, dataset_id: str) -> OfflineData:
+    import minari
+
+    if not (minari_root() / dataset_id / "data").exists():
+        if dataset_id.startswith("generated/pointmaze-") and dataset_id == task.default_dataset:
+            import make_dataset  # a missing PointMaze dataset is built the first time a task needs it
+
+            print(f"[data] {dataset_id} not found in {minari_root()}: building it now")
+            make_dataset.build_pointmaze(task.name)
+        elif dataset_id.startswith("generated/"):
+            raise DatasetError(_missing_minari_message(task, dataset_id, "it is built locally, not downloaded"))
+        elif not _network_reachable():
+            raise DatasetError(_missing_minari_message(task, dataset_id, "no network to download it from"))
+        else:
+            try:
+                minari.download_dataset(dataset_id)
+            except Exception as e:  # unknown id on the server, interrupted download, ...
+                raise DatasetError(_missing_minari_message(task, dataset_id, f"download failed ({e})")) from e
+    try:
+        ds = minari.load_dataset(dataset_id)
+    except Exception as e:
+        raise DatasetError(f"Minari dataset {dataset_id!r} at {minari_root() / dataset_id} cannot be read: {e}") from e
+    parts = []
+    for ep in ds.iterate_episodes():
+        obs = map_observation(task, "minari", ep.observations)  # [T + 1, obs_dim]
+        rewards = np.asarray(ep.rewards, dtype=np.float64)
+        if task.domain == "kitchen":
+            raw = rewards
+            success = rewards >= 4.0
+        elif task.domain == "adroit":
+            if "success" not in ep.infos:
+                raise DatasetError(f"Minari dataset {dataset_id!r} has no infos['success'], which {task.name!r} needs "
+                                   "for its binary reward")
+            success = np.asarray(ep.infos["success"], dtype=bool)[1:]  # infos[t + 1] belongs to step t
+            raw = success - 1.0
+        else:
+            success = (rewards > 0) | np.asarray(ep.infos.get("success", np.zeros(len(rewards) + 1)), dtype=bool)[1:]
+            raw = success.astype(np.float64)
+        terminals = success | np.asarray(ep.terminations, dtype=bool)
+        ends = np.asarray(ep.truncations, dtype=bool) | terminals
+        parts.append((obs[:-1], np.asarray(ep.actions), raw, obs[1:], terminals, ends))
+    if not parts:
+        raise DatasetError(f"Minari dataset {dataset_id!r} holds no episodes")
+    return _assemble(task, parts, "minari", f"minari:{dataset_id}")
+
+
+def _load_d4rl_hdf5(task: Task, path: str) -> OfflineData:
+    import h5py
+
+    if not Path(path).exists():
+        raise DatasetError(f"D4RL-format file {path!r} for task {task.name!r} does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"{path!r} is not a readable hdf5 file: {e}") from e
+    with f:
+        for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
+            if key not in f:
+                raise DatasetError(f"{path}: missing key {key!r} (a D4RL-format file needs observations, actions, "
+                                   f"rewards, terminals, timeouts; it has {sorted(f.keys())})")
+        obs, actions = f["observations"][:], f["actions"][:]
+        rewards = f["rewards"][:].astype(np.float64).reshape(-1)
+        terminals = f["terminals"][:].astype(bool).reshape(-1)
+        timeouts = f["timeouts"][:].astype(bool).reshape(-1)
+        next_obs = f["next_observations"][:] if "next_observations" in f else None
+        goal_achieved = f["infos/goal_achieved"][:].astype(bool) if "infos/goal_achieved" in f else None
+    n = len(obs)
+    for key, arr in (("actions", actions), ("rewards", rewards), ("terminals", terminals), ("timeouts", timeouts)):
+        if len(arr) != n:
+            raise DatasetError(f"{path}: key {key!r} has {len(arr)} rows but 'observations' has {n}")
+    if next_obs is None:  # D4RL files without next_observations: the next row, within an episode
+        keep = np.ones(n, dtype=bool)
+        keep[-1] = False
+        keep &= ~timeouts | terminals
+        next_obs = np.concatenate([obs[1:], obs[-1:]])
+    else:
+        keep = np.ones(n, dtype=bool)
+    if task.domain == "kitchen":
+        raw, success = rewards, rewards >= 4.0
+    elif task.domain == "adroit":
+        if goal_achieved is not None:
+            success = goal_achieved.reshape(-1)
+        elif np.isin(rewards, (-1.0, 0.0)).all():
+            success = rewards == 0.0
+        else:
+            raise DatasetError(f"{path}: the adroit binary tasks need rewards in {{-1, 0}} or infos/goal_achieved")
+        raw = success - 1.0
+    else:
+        success = rewards > 0
+        raw = success.astype(np.float64)
+    terminals = terminals | success
+    ends = timeouts | terminals
+    part = (obs, actions, raw, next_obs, terminals, ends)
+    part = tuple(a[keep] for a in part)
+    # A dropped row (a time-limit end without its next observation) closes the trajectory before it.
+    dropped_next = np.concatenate([~keep[1:], [True]])[keep]
+    part = part[:5] + (part[5] | dropped_next,)
+    return _assemble(task, [part], "d4rl", f"hdf5:{path}")
+
+
+def _load_awac(task: Task, paths: list[str]) -> OfflineData:
+    parts = []
+    for path in paths:
+        if not Path(path).exists():
+            raise DatasetError(f"AWAC-format file {path!r} for task {task.name!r} does not exist")
+        try:
+            trajectories = np.load(path, allow_pickle=True)
+        except Exception as e:
+            raise DatasetError(f"{path!r} is not a readable AWAC .npy file (a pickled list of trajectory dicts): {e}") from e
+        for k, traj in enumerate(trajectories):
+            for key in ("observations", "next_observations", "actions", "rewards"):
+                if key not in traj:
+                    raise DatasetError(f"{path}: trajectory {k} is missing key {key!r}")
+
+            def states(seq):  # demo observations may be per-step dicts holding state_observation
+                return np.stack([s["state_observation"] if isinstance(s, dict) else s for s in seq])
+
+            rewards = np.asarray(traj["rewards"], dtype=np.float64).reshape(-1)
+            success = rewards == 0.0  # AWAC binary rewards are -1 / 0
+            parts.append((states(traj["observations"]), np.asarray(traj["actions"]), success - 1.0,
+                          states(traj["next_observations"]), success, np.zeros_like(success)))
+    return _assemble(task, parts, "minari", "awac:" + ",".join(paths))
+
+
+def _assemble(task: Task, parts: list[tuple], layout: str, source: str) -> OfflineData:
+    """Concatenate trajectories; adroit gets Cal-QL's processing; everything gets checked shapes."""
+    if task.domain == "adroit":
+        parts = [_calql_adroit_processing(p) for p in _split_trajectories(parts)]
+        parts = [p for p in parts if p is not None]
+        if not parts:
+            raise DatasetError(f"{source}: no trajectory ever succeeds, so Cal-QL's processing leaves nothing")
+    obs, actions, raw, next_obs, terminals, ends = (np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(6))
+    terminals = terminals.astype(bool)
+    ends = ends.astype(bool) | terminals
+    if len(obs) > 1:  # an observation jump between consecutive rows also separates trajectories
+        ends[:-1] |= np.any(next_obs[:-1] != obs[1:], axis=-1)
+    if len(ends):
+        ends[-1] = True
+    return OfflineData(
+        observations=obs.astype(np.float32),
+        actions=np.clip(actions, -ACTION_CLIP, ACTION_CLIP).astype(np.float32),
+        rewards=task.train_reward(raw),
+        next_observations=next_obs.astype(np.float32),
+        terminals=terminals.astype(np.float32),
+        trajectory_ends=ends,
+        layout=layout,
+        source=source,
+    )
+
+
+def _split_trajectories(parts: list[tuple]) -> list[tuple]:
+    out = []
+    for part in parts:
+        ends = np.asarray(part[5], dtype=bool).copy()
+        if len(ends):
+            ends[-1] = True
+        start = 0
+        for end in np.flatnonzero(ends):
+            out.append(tuple(np.asarray(a)[start:end + 1] for a in part))
+            start = end + 1
+    return out
+
+
+def _calql_adroit_processing(traj: tuple) -> tuple | None:
+    """Cal-QL: drop a trajectory that never succeeds, cut it after its last success, success = terminal."""
+    obs, actions, raw, next_obs, _, _ = traj
+    success = np.asarray(raw) == 0.0
+    if not success.any():
+        return None
+    last = int(np.flatnonzero(success)[-1]) + 1
+    ends = np.zeros(last, dtype=bool)
+    ends[-1] = True
+    return obs[:last], actions[:last], raw[:last], next_obs[:last], success[:last], ends
+
+
+def _check_fits(task: Task, data: OfflineData) -> None:
+    want_obs, want_act = observation_dim(task, data.layout), action_dim(task)
+    for key, arr, want in (("observations", data.observations, want_obs), ("next_observations", data.next_observations, want_obs),
+                           ("actions", data.actions, want_act)):
+        if arr.ndim != 2 or arr.shape[1] != want:
+            raise DatasetError(f"{data.source}: key {key!r} has shape {arr.shape}, but task {task.name!r} "
+                               f"({task.env_id}, {data.layout} layout) needs (N, {want})")
+
+
+# ---- command line ----
+def main() -> None:
+    print(f"Minari cache: {minari_root()}")
+    print(f"{'task':24s} {'environment':30s} {'default dataset':34s} present")
+    for task in TASKS.values():
+        present = "yes" if dataset_present(task) else "no"
+        print(f"{task.name:24s} {task.env_id:30s} {task.default_dataset:34s} {present}")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    main()

@@ -1,0 +1,332 @@
+"""Build offline datasets here, with no network, as real Minari datasets in the local Minari cache.
+
+  python algos/make_dataset.py pointmaze-medium   # planner + PD controller data (protocol §4)
+  python algos/make_dataset.py door-binary        # AWAC recipe from the DAPG expert (protocol §3)
+
+A build writes into a staging folder next to the cache and moves the finished dataset into place,
+so an interrupted build leaves nothing in the cache. `--force` replaces an existing dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import pickle
+import shutil
+import sys
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import data  # noqa: E402
+
+DAPG_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "dapg"
+# transitions per PointMaze dataset: each builds in well under 2 minutes on 2 cores
+POINTMAZE_SIZES = {"pointmaze-umaze": 100_000, "pointmaze-medium": 200_000, "pointmaze-large": 300_000}
+
+
+# ---- writing a Minari dataset atomically ----
+@contextlib.contextmanager
+def _staged_minari_path(dataset_id: str, force: bool):
+    """Point Minari at a staging folder; on success move the dataset into the real cache."""
+    root = data.minari_root()
+    final = root / dataset_id
+    if (final / "data").exists() and not force:
+        raise SystemExit(f"{dataset_id} already exists in {root}; pass --force to rebuild it")
+    root.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=root))
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(staging)
+    try:
+        yield
+        os.environ.pop("MINARI_DATASETS_PATH")
+        if previous is not None:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+        if final.exists():
+            shutil.rmtree(final)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(staging / dataset_id), str(final))
+        # Minari keeps namespace metadata next to the datasets; carry it over.
+        for meta in staging.rglob("namespace_metadata.json"):
+            target = root / meta.relative_to(staging)
+            if not target.exists():
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy(meta, target)
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def write_minari(dataset_id: str, episodes: list[dict], observation_space, action_space, description: str,
+                 force: bool = False) -> None:
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    buffers = [EpisodeBuffer(id=k, **ep) for k, ep in enumerate(episodes)]
+    with _staged_minari_path(dataset_id, force):
+        minari.create_dataset_from_buffers(
+            dataset_id, buffers, observation_space=observation_space, action_space=action_space,
+            algorithm_name="algos/make_dataset.py", description=description)
+
+
+# ---- PointMaze: planner + PD controller (protocol §4) ----
+def bfs_distances(maze: tuple[str, ...], goal: tuple[int, int]) -> dict[tuple[int, int], int]:
+    """Steps from every free cell to `goal` over 4-connected free cells."""
+    dist = {goal: 0}
+    queue = deque([goal])
+    while queue:
+        i, j = queue.popleft()
+        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            n = (i + di, j + dj)
+            if maze[n[0]][n[1]] != "1" and n not in dist:
+                dist[n] = dist[(i, j)] + 1
+                queue.append(n)
+    return dist
+
+
+def next_waypoint(cell: tuple[int, int], dist: dict) -> tuple[int, int]:
+    """The neighbouring cell one step closer to the goal (the goal cell itself at the goal)."""
+    if dist.get(cell, 0) == 0:
+        return cell
+    i, j = cell
+    return min(((i + di, j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)) if (i + di, j + dj) in dist),
+               key=dist.get)
+
+
+def pd_action(target_xy, xy, velocity, kp: float = 10.0, kd: float = 1.0) -> np.ndarray:
+    return np.clip(kp * (target_xy - xy) - kd * velocity, -1.0, 1.0)
+
+
+def pointmaze_episode(env, maze, rng: np.random.Generator, start, goal, noise: float, degraded: bool,
+                      random_stretch: tuple[int, int] = (40, 120)) -> dict:
+    """One episode. A degraded one is steered to a decoy cell and acts at random in long stretches."""
+    gym_env = env.env.unwrapped
+    obs, _ = env.env.reset(options={"reset_cell": np.array(start), "goal_cell": np.array(goal)})
+    free = data.maze_cells(maze, "0")
+    target_cell = free[rng.integers(len(free))] if degraded else goal
+    dist = bfs_distances(maze, target_cell)
+    random_left = 0
+    observations, actions, rewards, terminations, truncations, successes = [obs], [], [], [], [], [False]
+    for _ in range(env.horizon):
+        xy, velocity = obs["observation"][:2], obs["observation"][2:]
+        if degraded and random_left == 0 and rng.random() < 0.02:
+            random_left = int(rng.integers(*random_stretch))
+        if random_left > 0:
+            action = rng.uniform(-1.0, 1.0, size=2)
+            random_left -= 1
+        else:
+            cell = tuple(int(c) for c in gym_env.maze.cell_xy_to_rowcol(xy))
+            waypoint = next_waypoint(cell, dist)
+            target_xy = obs["desired_goal"] if waypoint == goal and cell == goal else gym_env.maze.cell_rowcol_to_xy(np.array(waypoint))
+            action = np.clip(pd_action(target_xy, xy, velocity) + noise * rng.standard_normal(2), -1.0, 1.0)
+        obs, reward, terminated, truncated, info = env.env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        terminations.append(terminated)
+        truncations.append(truncated and not terminated)
+        successes.append(bool(info["success"]))
+        if terminated or truncated:
+            break
+    return dict(
+        observations={k: np.stack([o[k] for o in observations]) for k in ("observation", "achieved_goal", "desired_goal")},
+        actions=np.stack(actions).astype(np.float32), rewards=np.asarray(rewards, dtype=np.float64),
+        terminations=np.asarray(terminations), truncations=np.asarray(truncations),
+        infos={"success": np.asarray(successes)})
+
+
+def generate_pointmaze(task_name: str, num_transitions: int, seed: int, noise: float = 0.5,
+                       degraded_fraction: float = 0.33) -> tuple[list[dict], object]:
+    """Diverse data: random start and goal cells per episode; a share of degraded episodes."""
+    task = data.get_task(task_name)
+    maze = tuple(row.replace("r", "0").replace("g", "0") for row in task.maze)
+    env = data.TaskEnv(task, "minari", train=False)
+    # Random start/goal per episode come from reset options; the env's own cells are not used.
+    env.env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    free = data.maze_cells(maze, "0")
+    episodes, total = [], 0
+    while total < num_transitions:
+        start, goal = (free[k] for k in rng.choice(len(free), size=2, replace=False))
+        ep = pointmaze_episode(env, maze, rng, start, goal, noise, degraded=rng.random() < degraded_fraction)
+        episodes.append(ep)
+        total += len(ep["actions"])
+    env.close()
+    return episodes, env.env.observation_space
+
+
+def build_pointmaze(task_name: str, num_transitions: int | None = None, seed: int = 0, noise: float = 0.5,
+                    degraded_fraction: float = 0.33, force: bool = False) -> None:
+    task = data.get_task(task_name)
+    num_transitions = num_transitions or POINTMAZE_SIZES[task_name]
+    t0 = time.time()
+    episodes, observation_space = generate_pointmaze(task_name, num_transitions, seed, noise, degraded_fraction)
+    import gymnasium as gym
+
+    success = np.mean([ep["infos"]["success"].any() for ep in episodes])
+    write_minari(task.default_dataset, episodes, observation_space, gym.spaces.Box(-1.0, 1.0, (2,), np.float32),
+                 f"{task_name}: planner + PD controller, noise {noise}, degraded share {degraded_fraction}, seed {seed}",
+                 force=force)
+    n = sum(len(ep["actions"]) for ep in episodes)
+    print(f"[make_dataset] {task.default_dataset}: {len(episodes)} episodes, {n} transitions, "
+          f"success fraction {success:.2f}, built in {time.time() - t0:.0f}s -> {data.minari_root() / task.default_dataset}")
+
+
+# ---- adroit binary: AWAC recipe from the DAPG expert policies (protocol §3) ----
+class _Placeholder:
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __setstate__(self, state):
+        self.__dict__.update(state if isinstance(state, dict) else {"state": state})
+
+
+class _DapgUnpickler(pickle.Unpickler):
+    """Reads the old mjrl policy pickles without mjrl (see shared/data/dapg/README.md)."""
+
+    def find_class(self, module, name):
+        if module.startswith("mjrl"):
+            return _Placeholder
+        if name == "_get_thnn_function_backend":
+            return lambda *args, **kwargs: None
+        if module == "numpy.core.multiarray":
+            module = "numpy._core.multiarray"
+        return super().find_class(module, name)
+
+
+class DapgPolicy:
+    """The DAPG Gaussian MLP policy as numpy: mean action and the per-dimension std."""
+
+    def __init__(self, path: Path):
+        if not path.exists():
+            raise SystemExit(f"DAPG policy {path} not found. It ships in the project's shared/data/dapg/ folder "
+                             "(not in a user's clone); pass --policy-path to point at a copy.")
+        with open(path, "rb") as f:
+            policy = _DapgUnpickler(f).load()
+        model = policy.model
+        as_np = lambda t: t.detach().cpu().numpy().astype(np.float64)  # noqa: E731
+        self.in_shift, self.in_scale = as_np(model.in_shift), as_np(model.in_scale)
+        self.out_shift, self.out_scale = as_np(model.out_shift), as_np(model.out_scale)
+        layers = model._modules["fc_layers"]._modules
+        self.layers = [(as_np(layers[k]._parameters["weight"]), as_np(layers[k]._parameters["bias"]))
+                       for k in sorted(layers, key=int)]
+        self.std = np.exp(as_np(policy.log_std))
+
+    def mean_action(self, obs: np.ndarray) -> np.ndarray:
+        x = (obs - self.in_shift) / (self.in_scale + 1e-8)
+        for k, (w, b) in enumerate(self.layers):
+            x = x @ w.T + b
+            if k < len(self.layers) - 1:
+                x = np.tanh(x)
+        return np.clip(x * self.out_scale + self.out_shift, -1.0, 1.0)
+
+
+def adroit_rollout(env: data.TaskEnv, act, rng: np.random.Generator, noise_std) -> dict:
+    """One full-horizon episode (AWAC data ran to the horizon; Cal-QL processing cuts it on load)."""
+    gym_env = env.env
+    obs, _ = gym_env.reset(seed=int(rng.integers(2**31)))
+    observations, actions, successes = [obs], [], [False]
+    for _ in range(env.horizon):
+        action = np.clip(act(obs) + noise_std * rng.standard_normal(env.action_dim), -1.0, 1.0)
+        obs, _, _, truncated, info = gym_env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        successes.append(bool(info["success"]))
+        if truncated:
+            break
+    successes = np.asarray(successes)
+    n = len(actions)
+    return dict(observations=np.stack(observations).astype(np.float32), actions=np.stack(actions).astype(np.float32),
+                rewards=successes[1:].astype(np.float64) - 1.0, terminations=np.zeros(n, bool),
+                truncations=np.arange(n) == n - 1, infos={"success": successes})
+
+
+def train_bc(observations: np.ndarray, actions: np.ndarray, steps: int, seed: int):
+    """BC policy: MLP 2x256, tanh output, MSE, Adam, batch 256, on normalised observations."""
+    import torch
+
+    torch.manual_seed(seed)
+    mean, std = observations.mean(0), observations.std(0) + 1e-3
+    obs_t = torch.as_tensor((observations - mean) / std, dtype=torch.float32)
+    act_t = torch.as_tensor(actions, dtype=torch.float32)
+    net = torch.nn.Sequential(torch.nn.Linear(obs_t.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
+                              torch.nn.ReLU(), torch.nn.Linear(256, act_t.shape[1]), torch.nn.Tanh())
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(len(obs_t), (256,), generator=gen)
+        loss = ((net(obs_t[idx]) - act_t[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    def act(obs):
+        with torch.no_grad():
+            return net(torch.as_tensor((obs - mean) / std, dtype=torch.float32)).numpy().astype(np.float64)
+
+    return act
+
+
+def build_adroit(task_name: str, policy_path: Path | None = None, num_expert: int = 25, num_bc: int = 500,
+                 bc_noise: float = 0.1, bc_steps: int = 3000, seed: int = 0, force: bool = False) -> None:
+    import gymnasium as gym
+
+    task = data.get_task(task_name)
+    policy_path = policy_path or DAPG_DIR / f"{task_name.split('-')[0]}-v0.pickle"
+    expert = DapgPolicy(Path(policy_path))
+    env = data.TaskEnv(task, "minari", train=False)
+    rng = np.random.default_rng(seed)
+    t0 = time.time()
+    expert_eps = [adroit_rollout(env, expert.mean_action, rng, expert.std) for _ in range(num_expert)]
+    obs = np.concatenate([ep["observations"][:-1] for ep in expert_eps])
+    act = np.concatenate([ep["actions"] for ep in expert_eps])
+    bc_policy = train_bc(obs, act, bc_steps, seed)
+    bc_eps = [adroit_rollout(env, bc_policy, rng, bc_noise) for _ in range(num_bc)]
+    env.close()
+    expert_success = np.mean([ep["infos"]["success"].any() for ep in expert_eps])
+    bc_success = np.mean([ep["infos"]["success"].any() for ep in bc_eps])
+    episodes = expert_eps + bc_eps
+    space = gym.spaces.Box(-np.inf, np.inf, (data.observation_dim(task, "minari"),), np.float32)
+    write_minari(task.default_dataset, episodes, space, gym.spaces.Box(-1.0, 1.0, (task_action_dim := data.action_dim(task),), np.float32),
+                 f"{task_name}: {num_expert} DAPG expert episodes (noise = policy std) + {num_bc} BC rollouts "
+                 f"(noise {bc_noise}), binary rewards, seed {seed}", force=force)
+    n = sum(len(ep["actions"]) for ep in episodes)
+    print(f"[make_dataset] {task.default_dataset}: expert part {num_expert} episodes, success {expert_success:.2f}; "
+          f"BC part {num_bc} episodes, success {bc_success:.2f}; {n} transitions (action dim {task_action_dim}) "
+          f"before Cal-QL processing, built in {time.time() - t0:.0f}s")
+
+
+def main() -> None:
+    builders = [n for n, t in data.TASKS.items() if t.domain in ("pointmaze", "adroit")]
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("task", help=f"one of: {', '.join(builders)}")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="replace an existing dataset of that id")
+    p.add_argument("--num-transitions", type=int, default=None, help=f"PointMaze size (default {POINTMAZE_SIZES})")
+    p.add_argument("--noise", type=float, default=0.5, help="PointMaze Gaussian action noise")
+    p.add_argument("--degraded-fraction", type=float, default=0.33, help="PointMaze share of degraded episodes")
+    p.add_argument("--policy-path", type=Path, default=None, help=f"DAPG policy pickle (default {DAPG_DIR}/<task>-v0.pickle)")
+    p.add_argument("--num-expert", type=int, default=25, help="adroit: expert episodes")
+    p.add_argument("--num-bc", type=int, default=500, help="adroit: BC-policy rollouts")
+    p.add_argument("--bc-noise", type=float, default=0.1, help="adroit: Gaussian noise on the BC policy's actions")
+    p.add_argument("--bc-steps", type=int, default=3000, help="adroit: BC training steps")
+    args = p.parse_args()
+    if args.task not in builders:
+        p.error(f"cannot build {args.task!r} here; buildable tasks: {', '.join(builders)}")
+    if data.get_task(args.task).domain == "pointmaze":
+        build_pointmaze(args.task, args.num_transitions, args.seed, args.noise, args.degraded_fraction, args.force)
+    else:
+        build_adroit(args.task, args.policy_path, args.num_expert, args.num_bc, args.bc_noise, args.bc_steps,
+                     args.seed, args.force)
+
+
+if __name__ == "__main__":
+    main()
