@@ -6,6 +6,12 @@ import warnings
 from pathlib import Path
 
 import pytest
+import torch
+
+# One thread per process: two torch processes with a thread per core each slow down tenfold (OpenMP
+# spin-waits) when a test runs one beside another, as the resume test does.
+os.environ["OMP_NUM_THREADS"] = "1"
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "algos"))

@@ -1,0 +1,130 @@
+"""Time the update step of an algorithm file on random data (not collected by pytest).
+
+  python tests/benchmark_update.py                 # cql.py, kitchen paper config and the PointMaze preset
+  python tests/benchmark_update.py --algo anchor --compile --device cuda
+
+Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
+matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
+
+
+def matmul_shapes(args, obs_dim: int, act_dim: int, alpha: float) -> list[tuple[int, int, int, int]]:
+    """(batch, rows, in, out) of every matmul one update runs, backward included."""
+    b, n = args.batch_size, args.cql_n_actions
+    critic = [obs_dim + act_dim, *args.critic_hidden, 1]
+    actor = [obs_dim, *args.actor_hidden]
+    heads = 2 * act_dim  # mean and log-std heads
+    shapes = []
+
+    def mlp(members, rows, sizes, grad_input=False, grad_weight=False):
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            shapes.append((members, rows, fan_in, fan_out))
+            if grad_input:
+                shapes.append((members, rows, fan_out, fan_in))
+            if grad_weight:
+                shapes.append((members, fan_in, rows, fan_out))
+
+    def actor_mlp(rows, backward):
+        mlp(1, rows, actor, grad_input=backward, grad_weight=backward)
+        mlp(1, rows, [actor[-1], heads], grad_input=backward, grad_weight=backward)
+
+    use_cql = alpha > 0
+    actor_mlp(2 * b, backward=False)  # policy samples at s and s'
+    mlp(args.num_critics, b, critic, grad_input=True, grad_weight=True)  # Q(s, a_data)
+    mlp(2, b * (n if args.max_target_backup else 1), critic)  # TD target, 2 target members
+    if use_cql:
+        mlp(2, b * 3 * n, critic, grad_input=True, grad_weight=True)  # CQL term, 2 members
+    actor_mlp(b, backward=True)  # actor loss
+    mlp(args.num_critics, b, critic, grad_input=True)  # dQ/da only
+    return shapes
+
+
+def plain_matmul_seconds(shapes, device, reps: int) -> float:
+    tensors = [(torch.randn(m, r, i, device=device), torch.randn(m, i, o, device=device)) for m, r, i, o in shapes]
+    for _ in range(2):
+        for x, w in tensors:
+            torch.bmm(x, w)
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        for x, w in tensors:
+            torch.bmm(x, w)
+    sync(device)
+    return (time.perf_counter() - t0) / reps
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, compile_: bool, label: str) -> None:
+    torch.manual_seed(0)
+    agent = module.make_agent(args, obs_dim, act_dim, device)
+    size = 100_000
+    buffer = module.ReplayBuffer(size, obs_dim, act_dim, device)
+    buffer.obs.normal_(), buffer.next_obs.normal_(), buffer.actions.uniform_(-1, 1), buffer.rewards.normal_()
+    buffer.size = size
+    update = torch.compile(module.update_step) if compile_ else module.update_step
+    alpha = args.alpha_off
+    for _ in range(3):  # warm-up (and compilation)
+        update(agent, buffer.sample(args.batch_size), alpha, args)
+    shapes = matmul_shapes(args, obs_dim, act_dim, alpha)
+    flops = sum(2 * m * r * i * o for m, r, i, o in shapes)
+    # Interleave the two timings and keep the best of each: the machine's speed drifts over seconds.
+    per_update, plain = float("inf"), float("inf")
+    for _ in range(ROUNDS):
+        sync(device)
+        count, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / ROUNDS or count < 2:
+            update(agent, buffer.sample(args.batch_size), alpha, args)
+            count += 1
+        sync(device)
+        per_update = min(per_update, (time.perf_counter() - t0) / count)
+        plain = min(plain, plain_matmul_seconds(shapes, device, reps=max(2, count // 2)))
+    print(f"{label:44s} {1 / per_update:8.1f} updates/s  {flops / per_update / 1e9:7.1f} GFLOP/s  "
+          f"plain bmm {flops / plain / 1e9:7.1f} GFLOP/s  fraction {plain / per_update:.2f}", flush=True)
+
+
+ROUNDS = 3
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algo", default="cql")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--seconds", type=float, default=20.0, help="timing window per configuration")
+    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd update step")
+    p.add_argument("--only", choices=["kitchen", "pointmaze"], default=None)
+    a = p.parse_args()
+    module = importlib.import_module(a.algo)
+    device = torch.device(a.device)
+    print(f"{a.algo}.py update step on {device} ({torch.get_num_threads()} threads, torch {torch.__version__})")
+    configs = {
+        # the kitchen paper config: 10 critics 3x512, actor 3x512, batch 512, 10 + 10 + 10 CQL actions
+        "kitchen": (module.preset("kitchen-mixed"), 59, 9),
+        "pointmaze": (module.preset("pointmaze-medium"), 6, 2),
+    }
+    for name, (args, obs_dim, act_dim) in configs.items():
+        if a.only and name != a.only:
+            continue
+        for compile_ in ([False, True] if a.compile else [False]):
+            label = f"{name} ({args.num_critics}x{list(args.critic_hidden)}, batch {args.batch_size})" + (" compiled" if compile_ else "")
+            benchmark(module, dataclasses.replace(args), obs_dim, act_dim, device, a.seconds, compile_, label)
+
+
+if __name__ == "__main__":
+    main()
