@@ -166,7 +166,10 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         raise SystemExit(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
     args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
     if args.resume:  # an interrupted run continues with the settings it started with
+        if not (Path(args.resume) / "config.json").exists():
+            raise SystemExit(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
         config = json.loads((Path(args.resume) / "config.json").read_text())
+        config.pop("algo")
         config["critic_hidden"], config["actor_hidden"] = tuple(config["critic_hidden"]), tuple(config["actor_hidden"])
         args = Args(**{**config, "resume": args.resume, "device": args.device})
     return args
@@ -601,7 +604,7 @@ def main(args: Args) -> Path:
     run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}")
     run_dir.mkdir(parents=True, exist_ok=True)
     if not args.resume:
-        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
+        (run_dir / "config.json").write_text(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2))
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
@@ -632,11 +635,17 @@ def main(args: Args) -> Path:
             torch.cuda.set_rng_state(checkpoint["cuda_rng"], device)
         state = checkpoint["state"]
         print(f"[{ALGO}] resumed from {checkpoint_path}: {state['phase']} step {state['step']}", flush=True)
-    elif args.load_offline:
-        checkpoint = load_offline_checkpoint(args.load_offline, architecture(args, obs_dim, act_dim))
-        load_agent_state(agent, checkpoint["agent"])
-        state = {"phase": "online", "step": 0, "episode": 0, "eval_rows": [], "offline_success": None}
-        print(f"[{ALGO}] loaded offline agent from {args.load_offline}: skipping the offline phase", flush=True)
+    else:
+        if args.resume:
+            print(f"[{ALGO}] {run_dir} holds no checkpoint yet: starting from the beginning", flush=True)
+        if args.load_offline:
+            checkpoint = load_offline_checkpoint(args.load_offline, architecture(args, obs_dim, act_dim))
+            load_agent_state(agent, checkpoint["agent"])
+            state.update(phase="online")
+            print(f"[{ALGO}] loaded offline agent from {args.load_offline}: skipping the offline phase", flush=True)
+    if state.get("finished"):
+        print(f"[{ALGO}] {run_dir} already finished: nothing to resume", flush=True)
+        return run_dir
     logger = Logger(args, run_dir, state["eval_rows"])
 
     def save_checkpoint() -> None:
@@ -698,6 +707,7 @@ def main(args: Args) -> Path:
     logger.eval("online", state["step"], *evaluate(agent.actor, eval_env, args.eval_episodes, device))
     save_atomic({"agent": agent_state(agent), "architecture": architecture(args, obs_dim, act_dim),
                  "args": dataclasses.asdict(args)}, run_dir / "final.pt")
+    state["finished"] = True
     save_checkpoint()
     logger.close()
     env.close()

@@ -168,6 +168,7 @@ def d4rl_offset(task: Task) -> np.ndarray:
 
 def kitchen_goal_vector(task: Task) -> np.ndarray:
     """D4RL's 30-d kitchen goal: the task elements' goal joint values at their qpos indices, else 0."""
+    _gym()
     from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
 
     goal = np.zeros(30)
@@ -212,7 +213,12 @@ def action_dim(task: Task) -> int:
 
 
 def _gym():
+    import farama_notifications
     import gymnasium as gym
+
+    # gymnasium-robotics prints a notice about the *Dense* adroit rewards at import; we use the sparse
+    # envs and compute the reward from info["success"], so it does not apply here.
+    farama_notifications.notifications.pop("gymnasium_robotics", None)
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
