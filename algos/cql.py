@@ -198,7 +198,10 @@ class Actor(nn.Module):
 
     def sample(self, obs: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised actions and their log-probabilities: [B, (n,) A] and [B, (n)]."""
-        mean, log_std = self(obs)
+        return self.sample_from(*self(obs), num_samples)
+
+    @staticmethod
+    def sample_from(mean: torch.Tensor, log_std: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if num_samples is not None:
             mean, log_std = (x.unsqueeze(1).expand(-1, num_samples, -1) for x in (mean, log_std))
         eps = torch.randn_like(mean)
@@ -399,47 +402,43 @@ def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, 
 
 # ---- replay and evaluation ----
 class ReplayBuffer:
-    """Transitions as preallocated tensors on the device; batches are drawn with torch.randint."""
+    """Transitions as preallocated tensors on the device, one per column; batches are drawn with torch.randint."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.obs = torch.zeros(capacity, obs_dim, device=device)
-        self.actions = torch.zeros(capacity, act_dim, device=device)
-        self.rewards = torch.zeros(capacity, device=device)
-        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
-        self.terminals = torch.zeros(capacity, device=device)
+        self.columns = {"obs": torch.zeros(capacity, obs_dim, device=device),
+                        "actions": torch.zeros(capacity, act_dim, device=device),
+                        "rewards": torch.zeros(capacity, device=device),
+                        "next_obs": torch.zeros(capacity, obs_dim, device=device),
+                        "terminals": torch.zeros(capacity, device=device)}
         self.size = 0
 
     @classmethod
-    def from_offline(cls, offline: data.OfflineData, device: torch.device) -> "ReplayBuffer":
+    def from_offline(cls, offline: data.OfflineData, device: torch.device, **extra: np.ndarray) -> "ReplayBuffer":
+        """The offline dataset as a buffer; extra: more per-transition columns of the same length."""
         buffer = cls(len(offline), offline.observations.shape[1], offline.actions.shape[1], device)
-        for name, array in (("obs", offline.observations), ("actions", offline.actions), ("rewards", offline.rewards),
-                            ("next_obs", offline.next_observations), ("terminals", offline.terminals)):
-            getattr(buffer, name).copy_(torch.as_tensor(array))
+        arrays = {"obs": offline.observations, "actions": offline.actions, "rewards": offline.rewards,
+                  "next_obs": offline.next_observations, "terminals": offline.terminals, **extra}
+        for name, array in arrays.items():
+            buffer.columns[name].copy_(torch.as_tensor(array))
         buffer.size = len(offline)
         return buffer
 
-    def add(self, obs, action, reward: float, next_obs, terminal: bool) -> None:
-        i = self.size
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = reward
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.terminals[i] = float(terminal)
+    def add(self, **transition) -> None:
+        for name, value in transition.items():
+            self.columns[name][self.size] = torch.as_tensor(value)
         self.size += 1
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
-        idx = torch.randint(self.size, (batch_size,), device=self.obs.device)
-        return {"obs": self.obs[idx], "actions": self.actions[idx], "rewards": self.rewards[idx],
-                "next_obs": self.next_obs[idx], "terminals": self.terminals[idx]}
+        idx = torch.randint(self.size, (batch_size,), device=self.columns["obs"].device)
+        return {name: column[idx] for name, column in self.columns.items()}
 
     def state_dict(self) -> dict:
-        return {"size": self.size, **{k: getattr(self, k)[: self.size].cpu()
-                                      for k in ("obs", "actions", "rewards", "next_obs", "terminals")}}
+        return {"size": self.size, **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         self.size = state["size"]
-        for k in ("obs", "actions", "rewards", "next_obs", "terminals"):
-            getattr(self, k)[: self.size] = state[k].to(self.obs.device)
+        for name, column in self.columns.items():
+            column[: self.size] = state[name].to(column.device)
 
 
 def mixed_batch(online_buffer: ReplayBuffer, offline_buffer: ReplayBuffer, batch_size: int,
@@ -684,7 +683,8 @@ def main(args: Args) -> Path:
             evaluated_at = step
         action = agent.actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
         next_obs, reward, terminated, truncated, _ = env.step(action)
-        online_buffer.add(obs, action, reward, next_obs, terminated)  # time-limit ends are bootstrapped
+        # time-limit ends are not terminal: they are bootstrapped
+        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
         obs = next_obs
         state["step"] = step = step + 1
         if step > args.warmup_steps:
@@ -694,7 +694,7 @@ def main(args: Args) -> Path:
                 check_finite(losses, "online", step, run_dir)
             updates_since_log += args.utd
         if step % args.log_every == 0:
-            if step > args.warmup_steps:
+            if updates_since_log:
                 logger.scalars(losses, step)
             logger.progress("online", step, args.online_steps, updates_since_log, step - last_log)
             last_log, updates_since_log = step, 0

@@ -76,7 +76,9 @@ def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, 
     agent = module.make_agent(args, obs_dim, act_dim, device)
     size = 100_000
     buffer = module.ReplayBuffer(size, obs_dim, act_dim, device)
-    buffer.obs.normal_(), buffer.next_obs.normal_(), buffer.actions.uniform_(-1, 1), buffer.rewards.normal_()
+    for name, column in buffer.columns.items():
+        column.uniform_(-1, 1)
+    buffer.columns["terminals"].zero_()
     buffer.size = size
     update = torch.compile(module.update_step) if compile_ else module.update_step
     alpha = args.alpha_off

@@ -1,0 +1,217 @@
+"""The CQL family: algos/anchor.py and algos/calql.py against algos/cql.py."""
+
+import dataclasses
+import math
+import re
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+
+import anchor
+import calql
+import cql
+import data
+from conftest import ROOT
+from test_cql import TINY, read_evals, toy_batch
+from test_data import write_minari_for
+
+ALGOS = ROOT / "algos"
+
+
+@pytest.fixture
+def pointmaze_data(minari_cache):
+    import make_dataset
+
+    make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=2000, seed=0)
+    return minari_cache
+
+
+def tiny(module, tmp_path, name="run", **overrides):
+    args = dataclasses.replace(module.preset(overrides.pop("env", "pointmaze-umaze")), **TINY)
+    return dataclasses.replace(args, run_dir=str(tmp_path / name), device="cpu", **overrides)
+
+
+def section(path, banner):
+    text = path.read_text()
+    match = re.search(rf"# ---- {re.escape(banner)} ----\n(.*?)(?=\n# ---- )", text, re.S)
+    assert match, (path, banner)
+    return match.group(1)
+
+
+@pytest.mark.parametrize("other", ["anchor.py", "calql.py"])
+def test_shared_sections_are_byte_identical(other):
+    for banner in ("networks", "checkpoints and logging"):
+        assert section(ALGOS / "cql.py", banner) == section(ALGOS / other, banner), banner
+    if other == "anchor.py":
+        assert section(ALGOS / "cql.py", "replay and evaluation") == section(ALGOS / other, "replay and evaluation")
+
+
+@pytest.mark.parametrize("other,limit", [("anchor.py", 120), ("calql.py", 160)])
+def test_diff_against_cql_stays_small(other, limit):
+    out = subprocess.run(["diff", str(ALGOS / "cql.py"), str(ALGOS / other)], capture_output=True, text=True).stdout
+    changed = sum(line.startswith(("<", ">")) for line in out.splitlines())
+    assert 0 < changed <= limit, changed
+
+
+# ---- ANCHOR ----
+def test_closed_form_kl_matches_monte_carlo_of_the_squashed_policies():
+    torch.manual_seed(0)
+    mean, log_std = torch.tensor([[0.3, -0.5]], dtype=torch.float64), torch.tensor([[-0.7, -1.0]], dtype=torch.float64)
+    mean_off, log_std_off = torch.tensor([[0.1, -0.2]], dtype=torch.float64), torch.tensor([[-0.9, -0.6]], dtype=torch.float64)
+    closed = anchor.gaussian_kl(mean, log_std, mean_off, log_std_off)
+    # Monte Carlo on the squashed actions: log pi(a) - log pi_off(a), each with its own tanh correction
+    n = 200_000
+    actions, log_p = anchor.Actor.sample_from(mean.expand(n, 2), log_std.expand(n, 2))
+    pre_tanh = torch.atanh(actions.clamp(-1 + 1e-12, 1 - 1e-12))
+    eps_off = (pre_tanh - mean_off) / log_std_off.exp()
+    log_q = (-0.5 * eps_off.pow(2) - log_std_off - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_q = log_q - (2 * (math.log(2) - pre_tanh - torch.nn.functional.softplus(-2 * pre_tanh))).sum(-1)
+    estimate = (log_p - log_q).mean()
+    assert abs(float(estimate - closed)) < 0.02 * float(closed) + 0.005, (float(estimate), float(closed))
+    assert float(anchor.gaussian_kl(mean, log_std, mean, log_std)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_kl_schedules():
+    args = dataclasses.replace(anchor.preset("pen-binary"), beta0=1.0, t_kl=80_000)
+    linear = [anchor.kl_weight_schedule(t, args) for t in (0, 40_000, 80_000, 200_000)]
+    assert linear == [1.0, 0.5, 0.0, 0.0]
+    constant = dataclasses.replace(args, kl_schedule="constant")
+    assert [anchor.kl_weight_schedule(t, constant) for t in (0, 40_000, 80_000, 200_000)] == [1.0] * 4
+    assert anchor.kl_weight_schedule(10, dataclasses.replace(args, beta0=0.0)) == 0.0  # the no-KL ablation
+    adaptive = dataclasses.replace(args, kl_schedule="adaptive", kl_budget0=0.5, kl_dual_lr=0.1)
+    beta = torch.tensor(1.0)
+    above = anchor.adaptive_kl_weight(beta, torch.tensor(2.0), 0, adaptive)
+    below = anchor.adaptive_kl_weight(beta, torch.tensor(0.1), 0, adaptive)
+    assert float(above) > 1.0 > float(below)
+    # the budget loosens: the same KL raises beta less at T_KL/2 (budget 0.75) than at 0 (budget 0.5)
+    assert float(anchor.adaptive_kl_weight(beta, torch.tensor(2.0), 40_000, adaptive)) < float(above)
+    assert float(anchor.adaptive_kl_weight(beta, torch.tensor(2.0), 80_000, adaptive)) == 0.0
+    assert float(anchor.adaptive_kl_weight(torch.tensor(0.0), torch.tensor(0.0), 0, adaptive)) == 0.0  # never negative
+
+
+def test_presets_follow_table_c1():
+    for env, (alpha_on, t_kl, beta0) in {"antmaze-large-diverse": (0.0, 80_000, 0.4), "antmaze-large-play": (0.0, 80_000, 0.2),
+                                         "door-binary": (0.0, 40_000, 0.2), "pen-binary": (0.0, 80_000, 1.0),
+                                         "kitchen-partial": (1.0, 160_000, 1.0), "kitchen-mixed": (1.0, 160_000, 1.0),
+                                         "kitchen-complete": (0.0, 160_000, 0.0), "relocate-binary": (0.0, 80_000, 0.0),
+                                         "antmaze-ultra-diverse": (0.0, 400_000, 1.0)}.items():
+        args = anchor.resolve_args(["--env", env])
+        assert (args.alpha_on, args.t_kl, args.beta0) == (alpha_on, t_kl, beta0), env
+    assert anchor.resolve_args(["--env", "door-binary"]).utd == 16
+
+
+def test_alpha_on_zero_critic_loss_is_td_only(monkeypatch):
+    """With alpha_on = 0 the online critic loss is exactly the plain TD loss; the CQL term never runs."""
+    args = dataclasses.replace(anchor.preset("pointmaze-umaze"), num_critics=2, critic_hidden=(8,), actor_hidden=(8,))
+    agent = anchor.make_agent(args, 3, 2, torch.device("cpu"))
+    monkeypatch.setattr(anchor, "cql_gap", lambda *a, **k: pytest.fail("the CQL term ran with alpha_on = 0"))
+    seen = {}
+    real_td = anchor.td_loss
+
+    def spy(*a, **k):
+        seen["td"] = real_td(*a, **k)
+        return seen["td"]
+
+    monkeypatch.setattr(anchor, "td_loss", spy)
+    losses = anchor.update_step(agent, toy_batch(), 0.0, args)
+    assert torch.equal(losses["losses/critic_td"], seen["td"].detach())
+    assert float(losses["losses/cql_penalty"]) == 0.0 and float(losses["losses/cql_gap"]) == 0.0
+
+
+def test_anchor_loads_a_cql_checkpoint_and_large_beta_keeps_the_actor_closer(pointmaze_data, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    source = cql.main(tiny(cql, tmp_path, "cql", offline_steps=200))
+    kls = {}
+    for beta0 in (0.0, 50.0):
+        run = anchor.main(tiny(anchor, tmp_path, f"beta{beta0}", load_offline=str(source / "offline.pt"), beta0=beta0,
+                               t_kl=10_000, online_steps=400, warmup_steps=50, log_every=25, actor_lr=3e-3))
+        source_step0 = next(r for r in read_evals(source) if r[0] == "online")
+        assert read_evals(run)[0] == source_step0  # online step 0 is the shared offline policy
+        events = EventAccumulator(str(run)).Reload()
+        kls[beta0] = np.mean([e.value for e in events.Scalars("anchor/kl")][-6:])
+        betas = [e.value for e in events.Scalars("anchor/beta")]
+        assert betas[0] == pytest.approx(beta0 * (1 - 75 / 10_000), rel=1e-3)
+    assert kls[50.0] < 0.5 * kls[0.0], kls
+
+
+def test_anchor_smoke_pointmaze_and_adroit(pointmaze_data, tmp_path):
+    run = anchor.main(tiny(anchor, tmp_path, "pm", kl_schedule="adaptive", t_kl=100))
+    assert len(read_evals(run)) == 4 and (run / "offline.pt").exists()
+    write_minari_for("door-binary")
+    assert len(read_evals(anchor.main(tiny(anchor, tmp_path, "door", env="door-binary", batch_size=4)))) == 4
+
+
+# ---- Cal-QL ----
+class FakeCritic:
+    """Q = 0 on uniform actions and -100 on policy actions (uniform actions are the first n of each state)."""
+
+    num_critics = 2
+
+    def __call__(self, obs, action, members=None, detach_params=False):
+        n_total = obs.shape[0]
+        q = torch.full((len(members), n_total), -100.0)
+        per_state = 3 * self.n
+        q.view(len(members), -1, per_state)[..., : self.n] = 0.0
+        return q
+
+
+def test_calql_bound_touches_only_policy_actions():
+    n, batch_size, act_dim = 2, 4, 3
+    args = dataclasses.replace(calql.preset("pointmaze-umaze"), num_critics=2, cql_n_actions=n, cql_importance_sample=False)
+    critic = FakeCritic()
+    critic.n = n
+    agent = type("A", (), {"critic": critic})()
+    batch = {"obs": torch.zeros(batch_size, 5), "mc_returns": torch.full((batch_size,), 50.0)}
+    current = (torch.zeros(batch_size, n, act_dim), torch.zeros(batch_size, n))
+    q_data = torch.zeros(2, batch_size)
+    gap, bound_rate = calql.cql_gap(agent, batch, q_data, current, current, args)
+    # logits: uniform 0 (x n, untouched), data 0, current and next max(-100, 50) = 50 (x 2n)
+    expected = torch.logsumexp(torch.tensor([0.0] * (n + 1) + [50.0] * (2 * n)), 0)
+    assert torch.allclose(gap, expected.expand(2), atol=1e-5)
+    assert float(bound_rate) == 1.0
+    batch["mc_returns"] = torch.full((batch_size,), -500.0)  # below every Q: CQL unchanged
+    gap, bound_rate = calql.cql_gap(agent, batch, q_data, current, current, args)
+    assert torch.allclose(gap, torch.logsumexp(torch.tensor([0.0] * (n + 1) + [-100.0] * (2 * n)), 0).expand(2))
+    assert float(bound_rate) == 0.0
+
+
+def test_calql_online_buffer_holds_only_completed_episodes(pointmaze_data, tmp_path):
+    args = tiny(calql, tmp_path, online_steps=700, warmup_steps=100)
+    run = calql.main(args)
+    buffer = torch.load(run / "checkpoint.pt", weights_only=False)["online_buffer"]
+    size = buffer["size"]
+    assert 0 < size < 700  # the episode running at the end never entered the buffer
+    ends = (buffer["terminals"] > 0).numpy()
+    ends[:-1] |= (buffer["next_obs"][:-1] != buffer["obs"][1:]).any(-1).numpy()
+    ends[-1] = True
+    assert (buffer["terminals"][-1] > 0) or size % 300 == 0  # the last stored transition ends an episode
+    expected = data.mc_returns(buffer["rewards"].numpy(), ends, args.gamma, -5.0)
+    np.testing.assert_allclose(buffer["mc_returns"].numpy(), expected, rtol=1e-5)
+
+
+def test_calql_offline_checkpoint_restores_the_whole_agent(pointmaze_data, tmp_path):
+    run = calql.main(tiny(calql, tmp_path, online_steps=60, warmup_steps=60))
+    checkpoint = torch.load(run / "offline.pt", weights_only=False)
+    args = tiny(calql, tmp_path)
+    agent = calql.make_agent(args, 6, 2, torch.device("cpu"))
+    calql.load_agent_state(agent, checkpoint["agent"])
+    saved = checkpoint["agent"]
+    assert len(saved["critic"]) and saved["critic"]["weights.0"].shape[0] == args.num_critics
+    for part in ("actor", "critic", "target_critic"):
+        for k, v in getattr(agent, part).state_dict().items():
+            assert torch.equal(v, saved[part][k]), (part, k)
+    assert not torch.equal(saved["critic"]["weights.0"], saved["target_critic"]["weights.0"])  # targets are their own
+    assert float(agent.log_temperature) == float(saved["log_temperature"]) != 0.0
+    for name in ("actor_optimizer", "critic_optimizer", "temperature_optimizer"):
+        state = getattr(agent, name).state_dict()["state"]
+        assert state and all(torch.equal(state[k]["exp_avg"], saved[name]["state"][k]["exp_avg"]) for k in state)
+
+
+def test_calql_smoke_pointmaze_and_adroit(pointmaze_data, tmp_path):
+    run = calql.main(tiny(calql, tmp_path, "pm"))
+    assert len(read_evals(run)) == 4
+    write_minari_for("door-binary")
+    assert len(read_evals(calql.main(tiny(calql, tmp_path, "door", env="door-binary", batch_size=4)))) == 4
