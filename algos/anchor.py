@@ -60,9 +60,9 @@ class Args:
     wandb_project: str = "anchor-o2o"
     """W&B project, with --track"""
     # TRAINING
-    offline_steps: int = 20_000
+    offline_steps: int = 10_000
     """offline gradient steps"""
-    online_steps: int = 30_000
+    online_steps: int = 15_000
     """online env steps (the warm-up included)"""
     batch_size: int = 256
     """transitions per gradient step"""
@@ -122,7 +122,7 @@ class Args:
     # ANCHOR SPECIFIC
     beta0: float = 1.0
     """initial KL weight beta_0 (0: the no-KL ablation)"""
-    t_kl: int = 10_000
+    t_kl: int = 5_000
     """KL annealing interval T_KL in online env steps"""
     kl_schedule: Literal["linear", "constant", "adaptive"] = "linear"
     """linear: beta_0 max(1 - t/T_KL, 0) (the thesis); constant: beta_0 throughout (fixed-KL ablation);
@@ -160,8 +160,8 @@ TASK_PRESETS = {  # Table C.1 (alpha_on, T_KL, beta_0); pointmaze: a project cho
     "kitchen-partial": dict(alpha_on=1.0, t_kl=160_000, beta0=1.0),
     "kitchen-mixed": dict(alpha_on=1.0, t_kl=160_000, beta0=1.0),
     "kitchen-complete": dict(alpha_on=0.0, t_kl=160_000, beta0=0.0),
-    "pointmaze-medium": dict(offline_steps=20_000, tau=0.005),
-    "pointmaze-large": dict(offline_steps=30_000, online_steps=50_000, tau=0.005),
+    "pointmaze-medium": dict(offline_steps=18_000, online_steps=12_000, tau=0.005),
+    "pointmaze-large": dict(offline_steps=30_000, online_steps=30_000, tau=0.005),
 }
 
 

@@ -61,9 +61,9 @@ class Args:
     wandb_project: str = "anchor-o2o"
     """W&B project, with --track"""
     # TRAINING
-    offline_steps: int = 20_000
+    offline_steps: int = 10_000
     """offline gradient steps"""
-    online_steps: int = 30_000
+    online_steps: int = 15_000
     """online env steps (the warm-up included)"""
     batch_size: int = 256
     """transitions per gradient step"""
@@ -140,8 +140,8 @@ PRESETS = {
 }
 TASK_PRESETS = {
     "door-binary": dict(utd=16),  # the WSRL setting the thesis kept (Table C.1)
-    "pointmaze-medium": dict(offline_steps=20_000, tau=0.005),
-    "pointmaze-large": dict(offline_steps=30_000, online_steps=50_000, tau=0.005),
+    "pointmaze-medium": dict(offline_steps=18_000, online_steps=12_000, tau=0.005),
+    "pointmaze-large": dict(offline_steps=30_000, online_steps=30_000, tau=0.005),
 }
 
 

@@ -36,3 +36,26 @@ def minari_cache(tmp_path, monkeypatch):
 def needs_dapg():
     return pytest.mark.skipif(not DAPG_DIR.exists(),
                               reason=f"needs the DAPG policies in {DAPG_DIR} (the project's shared/ folder; not in a user's clone)")
+
+
+# Settings small enough for a smoke run of any algorithm file in a few seconds.
+TINY = dict(offline_steps=60, online_steps=120, warmup_steps=40, batch_size=32, num_critics=3, critic_hidden=(16, 16),
+            actor_hidden=(16, 16), eval_every=60, eval_episodes=1, offline_eval_every=30, log_every=20,
+            checkpoint_every=30, cql_n_actions=2)
+
+
+def tiny_args(module, tmp_path, name="run", **overrides):
+    """The module's preset for a task (default pointmaze-umaze) shrunk to TINY, writing to tmp_path/name."""
+    import dataclasses
+
+    args = dataclasses.replace(module.preset(overrides.pop("env", "pointmaze-umaze")), **TINY)
+    return dataclasses.replace(args, run_dir=str(tmp_path / name), device="cpu", **overrides)
+
+
+@pytest.fixture
+def pointmaze_data(minari_cache):
+    """A 2,000-transition PointMaze U-maze dataset in the test's Minari cache."""
+    import make_dataset
+
+    make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=2000, seed=0)
+    return minari_cache

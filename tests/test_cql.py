@@ -15,24 +15,12 @@ import torch
 
 import cql
 import data
-import make_dataset
-from conftest import ROOT
+import conftest
+from conftest import ROOT, TINY
 from test_data import write_minari_for
 
-TINY = dict(offline_steps=60, online_steps=120, warmup_steps=40, batch_size=32, num_critics=3, critic_hidden=(16, 16),
-            actor_hidden=(16, 16), eval_every=60, eval_episodes=1, offline_eval_every=30, log_every=20,
-            checkpoint_every=30, cql_n_actions=2)
-
-
-@pytest.fixture
-def pointmaze_data(minari_cache):
-    make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=2000, seed=0)
-    return minari_cache
-
-
 def tiny_args(tmp_path, name="run", **overrides) -> cql.Args:
-    args = dataclasses.replace(cql.preset(overrides.pop("env", "pointmaze-umaze")), **TINY)
-    return dataclasses.replace(args, run_dir=str(tmp_path / name), device="cpu", **overrides)
+    return conftest.tiny_args(cql, tmp_path, name, **overrides)
 
 
 def read_evals(run_dir) -> list[tuple]:

@@ -13,24 +13,11 @@ import anchor
 import calql
 import cql
 import data
-from conftest import ROOT
-from test_cql import TINY, read_evals, toy_batch
+from conftest import ROOT, tiny_args
+from test_cql import read_evals, toy_batch
 from test_data import write_minari_for
 
 ALGOS = ROOT / "algos"
-
-
-@pytest.fixture
-def pointmaze_data(minari_cache):
-    import make_dataset
-
-    make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=2000, seed=0)
-    return minari_cache
-
-
-def tiny(module, tmp_path, name="run", **overrides):
-    args = dataclasses.replace(module.preset(overrides.pop("env", "pointmaze-umaze")), **TINY)
-    return dataclasses.replace(args, run_dir=str(tmp_path / name), device="cpu", **overrides)
 
 
 def section(path, banner):
@@ -123,10 +110,10 @@ def test_alpha_on_zero_critic_loss_is_td_only(monkeypatch):
 def test_anchor_loads_a_cql_checkpoint_and_large_beta_keeps_the_actor_closer(pointmaze_data, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    source = cql.main(tiny(cql, tmp_path, "cql", offline_steps=200))
+    source = cql.main(tiny_args(cql, tmp_path, "cql", offline_steps=200))
     kls = {}
     for beta0 in (0.0, 50.0):
-        run = anchor.main(tiny(anchor, tmp_path, f"beta{beta0}", load_offline=str(source / "offline.pt"), beta0=beta0,
+        run = anchor.main(tiny_args(anchor, tmp_path, f"beta{beta0}", load_offline=str(source / "offline.pt"), beta0=beta0,
                                t_kl=10_000, online_steps=400, warmup_steps=50, log_every=25, actor_lr=3e-3))
         source_step0 = next(r for r in read_evals(source) if r[0] == "online")
         assert read_evals(run)[0] == source_step0  # online step 0 is the shared offline policy
@@ -138,10 +125,10 @@ def test_anchor_loads_a_cql_checkpoint_and_large_beta_keeps_the_actor_closer(poi
 
 
 def test_anchor_smoke_pointmaze_and_adroit(pointmaze_data, tmp_path):
-    run = anchor.main(tiny(anchor, tmp_path, "pm", kl_schedule="adaptive", t_kl=100))
+    run = anchor.main(tiny_args(anchor, tmp_path, "pm", kl_schedule="adaptive", t_kl=100))
     assert len(read_evals(run)) == 4 and (run / "offline.pt").exists()
     write_minari_for("door-binary")
-    assert len(read_evals(anchor.main(tiny(anchor, tmp_path, "door", env="door-binary", batch_size=4)))) == 4
+    assert len(read_evals(anchor.main(tiny_args(anchor, tmp_path, "door", env="door-binary", batch_size=4)))) == 4
 
 
 # ---- Cal-QL ----
@@ -179,7 +166,7 @@ def test_calql_bound_touches_only_policy_actions():
 
 
 def test_calql_online_buffer_holds_only_completed_episodes(pointmaze_data, tmp_path):
-    args = tiny(calql, tmp_path, online_steps=700, warmup_steps=100)
+    args = tiny_args(calql, tmp_path, online_steps=700, warmup_steps=100)
     run = calql.main(args)
     buffer = torch.load(run / "checkpoint.pt", weights_only=False)["online_buffer"]
     size = buffer["size"]
@@ -193,9 +180,9 @@ def test_calql_online_buffer_holds_only_completed_episodes(pointmaze_data, tmp_p
 
 
 def test_calql_offline_checkpoint_restores_the_whole_agent(pointmaze_data, tmp_path):
-    run = calql.main(tiny(calql, tmp_path, online_steps=60, warmup_steps=60))
+    run = calql.main(tiny_args(calql, tmp_path, online_steps=60, warmup_steps=60))
     checkpoint = torch.load(run / "offline.pt", weights_only=False)
-    args = tiny(calql, tmp_path)
+    args = tiny_args(calql, tmp_path)
     agent = calql.make_agent(args, 6, 2, torch.device("cpu"))
     calql.load_agent_state(agent, checkpoint["agent"])
     saved = checkpoint["agent"]
@@ -211,7 +198,7 @@ def test_calql_offline_checkpoint_restores_the_whole_agent(pointmaze_data, tmp_p
 
 
 def test_calql_smoke_pointmaze_and_adroit(pointmaze_data, tmp_path):
-    run = calql.main(tiny(calql, tmp_path, "pm"))
+    run = calql.main(tiny_args(calql, tmp_path, "pm"))
     assert len(read_evals(run)) == 4
     write_minari_for("door-binary")
-    assert len(read_evals(calql.main(tiny(calql, tmp_path, "door", env="door-binary", batch_size=4)))) == 4
+    assert len(read_evals(calql.main(tiny_args(calql, tmp_path, "door", env="door-binary", batch_size=4)))) == 4
