@@ -59,6 +59,10 @@ class Args:
     """also log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "anchor-o2o"
     """W&B project, with --track"""
+    maze_start: Optional[tuple[int, int]] = None
+    """maze tasks: (row, column) of the fixed start cell online and in evaluation; default the task's"""
+    maze_goal: Optional[tuple[int, int]] = None
+    """maze tasks: (row, column) of the fixed goal cell; default the task's (a pair far apart)"""
     # TRAINING
     offline_steps: int = 10_000
     """offline gradient steps"""
@@ -189,7 +193,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
             raise SystemExit(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
         config = json.loads((Path(args.resume) / "config.json").read_text())
         config.pop("algo")
-        config["critic_hidden"], config["actor_hidden"] = tuple(config["critic_hidden"]), tuple(config["actor_hidden"])
+        for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
+            config[key] = tuple(config[key]) if config[key] is not None else None
         args = Args(**{**config, "resume": args.resume, "device": args.device})
     return args
 
@@ -668,8 +673,12 @@ def main(args: Args) -> Path:
         offline = data.load_dataset(args.env, args.dataset)
     except data.DatasetError as e:
         raise SystemExit(f"error: {e}") from None
-    env = data.make_env(args.env, offline.layout, train=True)
-    eval_env = data.make_env(args.env, offline.layout, train=False)
+    maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
+    try:
+        env = data.make_env(args.env, offline.layout, train=True, **maze)
+        eval_env = data.make_env(args.env, offline.layout, train=False, **maze)
+    except ValueError as e:
+        raise SystemExit(f"error: --maze-start / --maze-goal: {e}") from None
     obs_dim, act_dim = env.observation_dim, env.action_dim
     offline_buffer = ReplayBuffer.from_offline(offline, device)
     print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "

@@ -234,7 +234,8 @@ class TaskEnv:
     tasks solved now.
     """
 
-    def __init__(self, task: Task, layout: str, train: bool, horizon: int | None = None):
+    def __init__(self, task: Task, layout: str, train: bool, horizon: int | None = None,
+                 start_cell: tuple[int, int] | None = None, goal_cell: tuple[int, int] | None = None):
         gym = _gym()
         kwargs: dict = {}
         if task.domain == "kitchen":
@@ -243,7 +244,8 @@ class TaskEnv:
         elif task.goal_task:
             # A D4RL-format file lives in D4RL's frame: build the maze with its rows reversed, so the
             # two frames differ by a translation only (a y-flip would mirror the ant's body state).
-            rows = task.maze[::-1] if layout == "d4rl" else task.maze
+            rows = with_start_and_goal(task.maze, start_cell, goal_cell)
+            rows = rows[::-1] if layout == "d4rl" else rows
             kwargs = dict(maze_map=maze_map(rows), continuing_task=False, reward_type="sparse")
         self.task, self.layout, self.train = task, layout, train
         self.horizon = horizon or task.horizon
@@ -277,9 +279,28 @@ class TaskEnv:
         self.env.close()
 
 
-def make_env(task_name: str, layout: str = "minari", *, train: bool = True, horizon: int | None = None) -> TaskEnv:
-    """The training env (train rewards) or, with train=False, the evaluation env (raw rewards)."""
-    return TaskEnv(get_task(task_name), layout, train, horizon)
+def with_start_and_goal(maze: tuple[str, ...], start_cell=None, goal_cell=None) -> tuple[str, ...]:
+    """The maze with its start ("r") and/or goal ("g") cell moved to the given (row, column)."""
+    rows = [list(r) for r in maze]
+    for symbol, cell in (("r", start_cell), ("g", goal_cell)):
+        if cell is None:
+            continue
+        i, j = cell
+        if not (0 <= i < len(rows) and 0 <= j < len(rows[0])) or rows[i][j] == "1":
+            free = maze_cells(maze, "0") + maze_cells(maze, "r") + maze_cells(maze, "g")
+            raise ValueError(f"cell {tuple(cell)} is a wall or outside the maze; free cells: {sorted(free)}")
+        rows = [["0" if c == symbol else c for c in r] for r in rows]
+        rows[i][j] = symbol
+    return tuple("".join(r) for r in rows)
+
+
+def make_env(task_name: str, layout: str = "minari", *, train: bool = True, horizon: int | None = None,
+             start_cell: tuple[int, int] | None = None, goal_cell: tuple[int, int] | None = None) -> TaskEnv:
+    """The training env (train rewards) or, with train=False, the evaluation env (raw rewards).
+
+    Maze tasks start and end in the task's fixed cells unless start_cell / goal_cell move them.
+    """
+    return TaskEnv(get_task(task_name), layout, train, horizon, start_cell, goal_cell)
 
 
 def episode_success(task_name: str, step_successes: list[float]) -> float:

@@ -346,3 +346,12 @@ def test_data_cli_lists_twelve_tasks(capsys):
     data.main()
     out = capsys.readouterr().out
     assert sum(name in out for name in data.TASKS) == 12
+
+
+def test_maze_start_and_goal_can_be_moved():
+    env = data.make_env("pointmaze-medium", start_cell=(1, 1), goal_cell=(3, 4))
+    obs = env.reset(seed=0)
+    np.testing.assert_allclose(obs[4:], [0.5, 0.5], atol=0.26)  # the goal cell's centre, plus reset noise
+    env.close()
+    with pytest.raises(ValueError, match=r"cell \(0, 0\) is a wall.*free cells: \[\(1, 1\)"):
+        data.make_env("pointmaze-medium", goal_cell=(0, 0))
