@@ -603,8 +603,7 @@ class Logger:
 
 # ---- main ----
 def main(args: Args) -> Path:
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          "cpu" if args.device == "auto" else args.device)
+    device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
     run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}")
     run_dir.mkdir(parents=True, exist_ok=True)
     if not args.resume:
@@ -656,6 +655,10 @@ def main(args: Args) -> Path:
         return run_dir
     logger = Logger(args, run_dir, state["eval_rows"])
 
+    def save_agent(path: Path) -> None:  # offline.pt / final.pt: the agent and what it must match to be loaded
+        save_atomic({"agent": agent_state(agent), "architecture": architecture(args, obs_dim, act_dim),
+                     "args": dataclasses.asdict(args)}, path)
+
     def save_checkpoint() -> None:
         save_atomic({"agent": agent_state(agent), "online_buffer": online_buffer.state_dict(),
                      "torch_rng": torch.get_rng_state(), "state": state,
@@ -677,8 +680,7 @@ def main(args: Args) -> Path:
                 logger.eval("offline", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
             if step % args.checkpoint_every == 0 and step < args.offline_steps:
                 save_checkpoint()
-        save_atomic({"agent": agent_state(agent), "architecture": architecture(args, obs_dim, act_dim),
-                     "args": dataclasses.asdict(args)}, run_dir / "offline.pt")
+        save_agent(run_dir / "offline.pt")
         state.update(phase="online", step=0, episode=0)
         save_checkpoint()
 
@@ -714,8 +716,7 @@ def main(args: Args) -> Path:
                 save_checkpoint()
             obs = env.reset(seed=episode_seed(args, state["episode"]))
     logger.eval("online", state["step"], *evaluate(agent.actor, eval_env, args.eval_episodes, device))
-    save_atomic({"agent": agent_state(agent), "architecture": architecture(args, obs_dim, act_dim),
-                 "args": dataclasses.asdict(args)}, run_dir / "final.pt")
+    save_agent(run_dir / "final.pt")
     state["finished"] = True
     save_checkpoint()
     logger.close()

@@ -38,6 +38,9 @@ class Task:
     env_id: str
     horizon: int
     default_dataset: str
+    obs_dim: int  # the agent's observation: Minari / AWAC layout
+    action_dim: int
+    d4rl_obs_dim: int | None = None  # the layout of D4RL-format hdf5 files (None: no such files)
     maze: tuple[str, ...] = ()  # maze rows ("1" wall, "0" free, "r" start, "g" goal), maze tasks only
     kitchen_tasks: tuple[str, ...] = ()
 
@@ -118,19 +121,19 @@ _KITCHEN_PARTIAL = ("microwave", "kettle", "light switch", "slide cabinet")
 
 def _tasks() -> dict[str, Task]:
     tasks = [
-        Task("kitchen-mixed", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/mixed-v2", kitchen_tasks=_KITCHEN_MIXED),
-        Task("kitchen-partial", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/partial-v2", kitchen_tasks=_KITCHEN_PARTIAL),
-        Task("kitchen-complete", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/complete-v2", kitchen_tasks=_KITCHEN_PARTIAL),
-        Task("antmaze-large-diverse", "antmaze", "AntMaze_Large-v4", 1000, "D4RL/antmaze/large-diverse-v1", maze=LARGE_MAZE),
-        Task("antmaze-large-play", "antmaze", "AntMaze_Large-v4", 1000, "D4RL/antmaze/large-play-v1", maze=LARGE_MAZE),
+        Task("kitchen-mixed", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/mixed-v2", 59, 9, 60, kitchen_tasks=_KITCHEN_MIXED),
+        Task("kitchen-partial", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/partial-v2", 59, 9, 60, kitchen_tasks=_KITCHEN_PARTIAL),
+        Task("kitchen-complete", "kitchen", "FrankaKitchen-v1", 280, "D4RL/kitchen/complete-v2", 59, 9, 60, kitchen_tasks=_KITCHEN_PARTIAL),
+        Task("antmaze-large-diverse", "antmaze", "AntMaze_Large-v4", 1000, "D4RL/antmaze/large-diverse-v1", 31, 8, 29, maze=LARGE_MAZE),
+        Task("antmaze-large-play", "antmaze", "AntMaze_Large-v4", 1000, "D4RL/antmaze/large-play-v1", 31, 8, 29, maze=LARGE_MAZE),
         # No public Minari dataset: a D4RL-format hdf5 must be given with --dataset.
-        Task("antmaze-ultra-diverse", "antmaze", "AntMaze_Large-v4", 700, "antmaze-ultra-diverse-v0.hdf5", maze=ULTRA_MAZE),
-        Task("pen-binary", "adroit", "AdroitHandPenSparse-v1", 100, "generated/pen-binary-v0"),
-        Task("door-binary", "adroit", "AdroitHandDoorSparse-v1", 200, "generated/door-binary-v0"),
-        Task("relocate-binary", "adroit", "AdroitHandRelocateSparse-v1", 200, "generated/relocate-binary-v0"),
-        Task("pointmaze-umaze", "pointmaze", "PointMaze_UMaze-v3", 300, "generated/pointmaze-umaze-v0", maze=POINT_UMAZE),
-        Task("pointmaze-medium", "pointmaze", "PointMaze_Medium-v3", 600, "generated/pointmaze-medium-v0", maze=POINT_MEDIUM),
-        Task("pointmaze-large", "pointmaze", "PointMaze_Large-v3", 800, "generated/pointmaze-large-v0", maze=POINT_LARGE),
+        Task("antmaze-ultra-diverse", "antmaze", "AntMaze_Large-v4", 700, "antmaze-ultra-diverse-v0.hdf5", 31, 8, 29, maze=ULTRA_MAZE),
+        Task("pen-binary", "adroit", "AdroitHandPenSparse-v1", 100, "generated/pen-binary-v0", 45, 24, 45),
+        Task("door-binary", "adroit", "AdroitHandDoorSparse-v1", 200, "generated/door-binary-v0", 39, 28, 39),
+        Task("relocate-binary", "adroit", "AdroitHandRelocateSparse-v1", 200, "generated/relocate-binary-v0", 39, 30, 39),
+        Task("pointmaze-umaze", "pointmaze", "PointMaze_UMaze-v3", 300, "generated/pointmaze-umaze-v0", 6, 2, maze=POINT_UMAZE),
+        Task("pointmaze-medium", "pointmaze", "PointMaze_Medium-v3", 600, "generated/pointmaze-medium-v0", 6, 2, maze=POINT_MEDIUM),
+        Task("pointmaze-large", "pointmaze", "PointMaze_Large-v3", 800, "generated/pointmaze-large-v0", 6, 2, maze=POINT_LARGE),
     ]
     return {t.name: t for t in tasks}
 
@@ -200,16 +203,7 @@ def map_observation(task: Task, layout: str, obs) -> np.ndarray:
 
 
 def observation_dim(task: Task, layout: str) -> int:
-    return {
-        ("kitchen", "minari"): 59, ("kitchen", "d4rl"): 60,
-        ("antmaze", "minari"): 31, ("antmaze", "d4rl"): 29,
-        ("pointmaze", "minari"): 6,
-    }.get((task.domain, layout)) or {"AdroitHandPenSparse-v1": 45}.get(task.env_id, 39)
-
-
-def action_dim(task: Task) -> int:
-    return {"kitchen": 9, "antmaze": 8, "pointmaze": 2}.get(task.domain) or {
-        "AdroitHandPenSparse-v1": 24, "AdroitHandDoorSparse-v1": 28, "AdroitHandRelocateSparse-v1": 30}[task.env_id]
+    return task.d4rl_obs_dim if layout == "d4rl" else task.obs_dim
 
 
 def _gym():
@@ -254,7 +248,7 @@ class TaskEnv:
         if xml and os.path.exists(xml):  # gymnasium-robotics leaves one maze xml per make in the temp dir
             os.remove(xml)
         self.observation_dim = observation_dim(task, layout)
-        self.action_dim = action_dim(task)
+        self.action_dim = task.action_dim
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         obs, _ = self.env.reset(seed=seed)
@@ -462,6 +456,8 @@ def _load_d4rl_hdf5(task: Task, path: str) -> OfflineData:
 
     if not Path(path).exists():
         raise DatasetError(f"D4RL-format file {path!r} for task {task.name!r} does not exist")
+    if task.d4rl_obs_dim is None:
+        raise DatasetError(f"task {task.name!r} has no D4RL-format data; give a Minari id (python algos/data.py lists them)")
     try:
         f = h5py.File(path, "r")
     except OSError as e:
@@ -587,7 +583,7 @@ def _calql_adroit_processing(traj: tuple) -> tuple | None:
 
 
 def _check_fits(task: Task, data: OfflineData) -> None:
-    want_obs, want_act = observation_dim(task, data.layout), action_dim(task)
+    want_obs, want_act = observation_dim(task, data.layout), task.action_dim
     for key, arr, want in (("observations", data.observations, want_obs), ("next_observations", data.next_observations, want_obs),
                            ("actions", data.actions, want_act)):
         if arr.ndim != 2 or arr.shape[1] != want:

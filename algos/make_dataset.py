@@ -294,13 +294,13 @@ def build_adroit(task_name: str, policy_path: Path | None = None, num_expert: in
     expert_success = np.mean([ep["infos"]["success"].any() for ep in expert_eps])
     bc_success = np.mean([ep["infos"]["success"].any() for ep in bc_eps])
     episodes = expert_eps + bc_eps
-    space = gym.spaces.Box(-np.inf, np.inf, (data.observation_dim(task, "minari"),), np.float32)
-    write_minari(task.default_dataset, episodes, space, gym.spaces.Box(-1.0, 1.0, (task_action_dim := data.action_dim(task),), np.float32),
+    space = gym.spaces.Box(-np.inf, np.inf, (task.obs_dim,), np.float32)
+    write_minari(task.default_dataset, episodes, space, gym.spaces.Box(-1.0, 1.0, (task.action_dim,), np.float32),
                  f"{task_name}: {num_expert} DAPG expert episodes (noise = policy std) + {num_bc} BC rollouts "
                  f"(noise {bc_noise}), binary rewards, seed {seed}", force=force)
     n = sum(len(ep["actions"]) for ep in episodes)
     print(f"[make_dataset] {task.default_dataset}: expert part {num_expert} episodes, success {expert_success:.2f}; "
-          f"BC part {num_bc} episodes, success {bc_success:.2f}; {n} transitions (action dim {task_action_dim}) "
+          f"BC part {num_bc} episodes, success {bc_success:.2f}; {n} transitions "
           f"before Cal-QL processing, built in {time.time() - t0:.0f}s")
 
 

@@ -35,7 +35,7 @@ def record_episodes(task_name: str, layout: str = "minari", seed: int = 0):
             obs, _, _, _, _ = env.env.step(env.env.action_space.sample())
             success = e == 0 and t == SUCCESS_STEP
             observations.append(obs)
-            actions.append(np.full(data.action_dim(task), 1.5))  # out of range: clipped on load
+            actions.append(np.full(task.action_dim, 1.5))  # out of range: clipped on load
             rewards.append({"kitchen": 4.0 if success else 1.0, "adroit": 0.0 if success else -1.0}.get(task.domain, float(success)))
             successes.append(success)
             if success and task.domain != "adroit":  # goal and kitchen episodes end at success
@@ -56,7 +56,7 @@ def write_minari_for(task_name: str, dataset_id: str | None = None):
     task = data.get_task(task_name)
     episodes, space = record_episodes(task_name)
     make_dataset.write_minari(dataset_id or task.default_dataset, episodes, space,
-                              gym.spaces.Box(-1, 1, (data.action_dim(task),), np.float32), "test data")
+                              gym.spaces.Box(-1, 1, (task.action_dim,), np.float32), "test data")
     return episodes
 
 
@@ -87,7 +87,7 @@ def check_loaded(task_name: str, loaded: data.OfflineData, episodes, layout: str
     # shapes fit the real env, and the mapped reset observation has the dataset's layout
     assert loaded.observations.shape[1] == env.observation_dim == reset_obs.shape[0]
     assert loaded.next_observations.shape == loaded.observations.shape
-    assert loaded.actions.shape[1] == env.action_dim == data.action_dim(task)
+    assert loaded.actions.shape[1] == env.action_dim == task.action_dim
     np.testing.assert_allclose(loaded.observations[0], reset_obs, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(loaded.next_observations[0], loaded.observations[1], rtol=1e-6)
     assert np.abs(loaded.actions).max() <= data.ACTION_CLIP
