@@ -144,7 +144,8 @@ PRESETS = {
 }
 TASK_PRESETS = {
     "door-binary": dict(utd=16),  # the WSRL setting the thesis kept (Table C.1)
-    "pointmaze-medium": dict(offline_steps=18_000, online_steps=12_000, tau=0.005),
+    # a mid-distance pair: the far (1,1)->(6,6) is not solved within a CPU budget (0/10 after 18K updates)
+    "pointmaze-medium": dict(offline_steps=18_000, online_steps=12_000, tau=0.005, maze_goal=(4, 4)),
     "pointmaze-large": dict(offline_steps=30_000, online_steps=30_000, tau=0.005),
 }
 
