@@ -44,9 +44,6 @@ def _staged_minari_path(dataset_id: str, force: bool):
     os.environ["MINARI_DATASETS_PATH"] = str(staging)
     try:
         yield
-        os.environ.pop("MINARI_DATASETS_PATH")
-        if previous is not None:
-            os.environ["MINARI_DATASETS_PATH"] = previous
         if final.exists():
             shutil.rmtree(final)
         final.parent.mkdir(parents=True, exist_ok=True)

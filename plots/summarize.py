@@ -56,7 +56,7 @@ def main() -> None:
         run = read_run(run_dir)
         cfg = run["config"]
         label = cfg.get("algo", run_dir.name.split("__")[1] if "__" in run_dir.name else "?")
-        label += "".join(f" {k}={cfg.get(k)}" for k in a.label_by)
+        label += "".join(f" {k}={cfg[k]}" for k in a.label_by if k in cfg)  # fields this algorithm has
         run["metrics"] = metrics(run, cfg["online_steps"], a.early_fraction, a.final_fraction)
         groups[(cfg["env"], label)].append(run)
     sep = " | " if a.markdown else "  "
