@@ -455,7 +455,8 @@ def _load_d4rl_hdf5(task: Task, path: str) -> OfflineData:
     import h5py
 
     if not Path(path).exists():
-        raise DatasetError(f"D4RL-format file {path!r} for task {task.name!r} does not exist")
+        raise DatasetError(f"D4RL-format file {path!r} for task {task.name!r} does not exist; pass the file "
+                           "with --dataset PATH.hdf5 (observations, actions, rewards, terminals, timeouts)")
     if task.d4rl_obs_dim is None:
         raise DatasetError(f"task {task.name!r} has no D4RL-format data; give a Minari id (python algos/data.py lists them)")
     try:
