@@ -421,9 +421,9 @@ def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, 
     act_dim = batch["actions"].shape[-1]
     use_cql = cql_alpha > 0
     n = args.cql_n_actions if use_cql or args.max_target_backup else 1
-    with torch.no_grad():  # policy samples at s and s' for the CQL term and the TD target
-        policy_actions, policy_log_probs = agent.actor.sample(torch.cat([obs, batch["next_obs"]]), n)
-        current, next_ = zip(policy_actions.chunk(2), policy_log_probs.chunk(2))
+    with torch.no_grad():  # policy samples at s' for the TD target and, with the CQL term, at s too
+        next_ = agent.actor.sample(batch["next_obs"], n)  # (actions [B, n, A], log-probs [B, n])
+        current = agent.actor.sample(obs, n) if use_cql else None
     q_data = agent.critic(obs, batch["actions"])  # [E, B]
     critic_td = td_loss(agent, batch, q_data, next_[0] if args.max_target_backup else next_[0][:, :1], args)
     if use_cql:
