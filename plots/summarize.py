@@ -5,7 +5,8 @@
 
 Per run: the offline success (online step 0, the pretrained policy), the catastrophic failure (the
 drop from the online-step-0 success to the minimum over the first --early-fraction of the online
-phase, thesis §2.2) and the final success (mean over the last --final-fraction). Runs are grouped by
+phase, thesis §2.2; Table F.5), the same drop over the whole online phase (Table F.4's 0-400K window)
+and the final success (mean over the last --final-fraction). Runs are grouped by
 (env, algorithm label); --label-by adds config fields to the label (e.g. beta0 kl_schedule).
 """
 
@@ -36,6 +37,7 @@ def metrics(run: dict, online_steps: int, early_fraction: float, final_fraction:
     early = success[steps <= early_fraction * online_steps]
     final = success[steps >= (1 - final_fraction) * online_steps]
     return {"offline": success[0], "catastrophic": max(0.0, success[0] - early.min()),
+            "catastrophic_all": max(0.0, success[0] - success.min()),
             "final": final.mean() if len(final) else float("nan"), "done": steps[-1] >= online_steps}
 
 
@@ -60,16 +62,18 @@ def main() -> None:
         run["metrics"] = metrics(run, cfg["online_steps"], a.early_fraction, a.final_fraction)
         groups[(cfg["env"], label)].append(run)
     sep = " | " if a.markdown else "  "
-    header = ["env", "variant", "seeds", "offline success", "catastrophic failure", "final success", "per seed (offline/CF/final)"]
+    header = ["env", "variant", "seeds", "offline success", f"catastrophic failure (first {a.early_fraction:.0%})",
+              "catastrophic failure (whole run)", "final success", "per seed (offline/CF/final)"]
     print(("| " if a.markdown else "") + sep.join(header) + (" |" if a.markdown else ""))
     if a.markdown:
         print("|" + "---|" * len(header))
     for (env, label), runs in sorted(groups.items()):
-        m = {k: np.array([r["metrics"][k] for r in runs]) for k in ("offline", "catastrophic", "final")}
+        columns = ("offline", "catastrophic", "catastrophic_all", "final")
+        m = {k: np.array([r["metrics"][k] for r in runs]) for k in columns}
         per_seed = ", ".join(f"s{r['config']['seed']}: {r['metrics']['offline']:.2f}/{r['metrics']['catastrophic']:.2f}/"
                              f"{r['metrics']['final']:.2f}" + ("" if r["metrics"]["done"] else " (unfinished)") for r in runs)
         cells = [env, label, str(len(runs))] + [f"{m[k].mean():.2f} ± {m[k].std(ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else 0:.2f}"
-                                               for k in ("offline", "catastrophic", "final")] + [per_seed]
+                                               for k in columns] + [per_seed]
         print(("| " if a.markdown else "") + sep.join(cells) + (" |" if a.markdown else ""))
     if a.plot:
         import matplotlib

@@ -24,8 +24,9 @@ def test_summarize_metrics(tmp_path, capsys):
     (run / "evals.csv").write_text("phase,step,success_rate,return,wall_time\n"
                                    + "".join(f"{p},{s},{v},0,0\n" for p, s, v in rows))
     m = summarize.metrics(summarize.read_run(run), 800, early_fraction=0.25, final_fraction=0.125)
-    # offline = online step 0; CF = 0.8 - min over steps <= 200; final = mean over steps >= 700
+    # offline = online step 0; CF = 0.8 - min over steps <= 200 (whole run: over all steps); final = mean over steps >= 700
     assert (m["offline"], round(m["catastrophic"], 6), m["final"], m["done"]) == (0.8, 0.5, 0.8, True)
+    assert round(m["catastrophic_all"], 6) == 0.7
     sys.argv = ["summarize.py", str(run), "--markdown"]
     summarize.main()
     assert "| pointmaze-umaze | cql | 1 | 0.80" in capsys.readouterr().out
