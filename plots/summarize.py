@@ -82,7 +82,7 @@ def main() -> None:
         import matplotlib.pyplot as plt
 
         envs = sorted({env for env, _ in groups})
-        fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.5), squeeze=False)
+        fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 5), squeeze=False)
         for ax, env in zip(axes[0], envs):
             for (e, label), runs in sorted(groups.items()):
                 if e != env:
@@ -93,7 +93,7 @@ def main() -> None:
                 ax.plot(runs[0]["steps"][:length], mean, label=label)
                 ax.fill_between(runs[0]["steps"][:length], mean - se, mean + se, alpha=0.2)
             ax.set(title=env, xlabel="online env step", ylabel="success rate", ylim=(-0.05, 1.05))
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15))  # below the axes, off the curves
         fig.tight_layout()
         fig.savefig(a.plot, dpi=120)
         print(f"wrote {a.plot}")
