@@ -67,8 +67,8 @@ def main() -> None:
     print(("| " if a.markdown else "") + sep.join(header) + (" |" if a.markdown else ""))
     if a.markdown:
         print("|" + "---|" * len(header))
+    columns = ("offline", "catastrophic", "catastrophic_all", "final")
     for (env, label), runs in sorted(groups.items()):
-        columns = ("offline", "catastrophic", "catastrophic_all", "final")
         m = {k: np.array([r["metrics"][k] for r in runs]) for k in columns}
         per_seed = ", ".join(f"s{r['config']['seed']}: {r['metrics']['offline']:.2f}/{r['metrics']['catastrophic']:.2f}/"
                              f"{r['metrics']['final']:.2f}" + ("" if r["metrics"]["done"] else " (unfinished)") for r in runs)
