@@ -24,11 +24,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
-import torch
-import torch.nn as nn
-import torch.nn.functional as F
-import tyro
+# Before torch loads OpenMP: idle OpenMP threads sleep instead of spin-waiting, so that runs side by side
+# do not slow each other down (36x measured on 2 cores; README, Speed). A value the user set wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+import tyro  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import data  # noqa: E402
@@ -56,6 +60,8 @@ class Args:
     """torch device; auto picks cuda when available"""
     compile: bool = False
     """torch.compile the update step"""
+    threads: int = 0
+    """CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N"""
     track: bool = False
     """also log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "anchor-o2o"
@@ -170,6 +176,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
     if env not in data.TASKS:
         raise SystemExit(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
     args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
+    if args.num_critics < 2:
+        raise SystemExit(f"--num-critics {args.num_critics}: at least 2 (the TD target draws 2 members)")
     if args.resume:  # an interrupted run continues with the settings it started with
         if not (Path(args.resume) / "config.json").exists():
             raise SystemExit(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
@@ -177,7 +185,7 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         config.pop("algo")
         for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
             config[key] = tuple(config[key]) if config[key] is not None else None
-        args = Args(**{**config, "resume": args.resume, "device": args.device})
+        args = Args(**{**config, "resume": args.resume, "device": args.device, "threads": args.threads})
     return args
 
 
@@ -210,7 +218,9 @@ class Actor(nn.Module):
     def sample_from(mean: torch.Tensor, log_std: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if num_samples is not None:
             mean, log_std = (x.unsqueeze(1).expand(-1, num_samples, -1) for x in (mean, log_std))
-        eps = torch.randn_like(mean)
+        # randn of the shape, not randn_like of an expanded tensor: the same numbers in eager mode, and
+        # compiled code (with inductor's fallback_random) draws them in the same order, so the two can be compared
+        eps = torch.randn(mean.shape, device=mean.device, dtype=mean.dtype)
         pre_tanh = mean + log_std.exp() * eps
         # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)) for stability
         log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
@@ -296,8 +306,15 @@ def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> 
 
 
 # ---- algorithm ----
-def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor:
-    return torch.randperm(num_critics, device=device)[:k]
+def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
+    """k distinct members drawn at random; None (all members, nothing drawn) when k >= num_critics.
+
+    The losses that use them are symmetric in the members (a min, a sum), so all members in their own order
+    give what any order gives. Indexing by a full permutation tripped inductor's randperm-index pattern
+    (torch 2.13: --compile crashed with 2 critics), and a permutation drawn but unused is dropped by the
+    compiler, which would leave compiled and eager runs on different random streams.
+    """
+    return torch.randperm(num_critics, device=device)[:k] if k < num_critics else None
 
 
 def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, next_actions: torch.Tensor,
@@ -335,7 +352,7 @@ def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, 
     lower_bound = batch["mc_returns"].view(1, batch_size, 1)  # V^mu(s) by the MC return-to-go of s
     bound_rate = torch.cat([q_current, q_next], -1).lt(lower_bound).float().mean()
     q_current, q_next = torch.maximum(q_current, lower_bound), torch.maximum(q_next, lower_bound)
-    q_data_members = q_data[members]  # [2, B]
+    q_data_members = q_data if members is None else q_data[members]  # [2, B]
     if args.cql_importance_sample:  # divide by each sample's density: uniform 0.5^A, the policy's pi(a|s)
         logits = torch.cat([q_uniform + act_dim * math.log(2.0), q_current - current[1], q_next - next_[1]], -1)
     else:
@@ -567,6 +584,8 @@ class Logger:
         self._write_evals()
         self.last_success = float("nan")
         self.clock = time.time()
+        self.env_step_cost: float | None = None  # seconds per env step (evaluations included), measured
+        self.update_cost: float | None = None  # seconds per gradient step, measured
 
     def _write_evals(self) -> None:
         with open(self.evals_path, "w", newline="") as f:
@@ -590,17 +609,33 @@ class Logger:
         self.last_success = success
         print(f"[{phase} {step}] eval success {success:.2f}  return {ret:.1f}", flush=True)
 
-    def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int) -> None:
-        """updates / env_steps: counts since the previous progress line (the ETA uses the phase's own rate)."""
+    def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int,
+                 updates_left: int) -> float | None:
+        """updates / env_steps: counts since the previous progress line; updates_left: gradient steps the phase
+        has still to run. Returns the ETA in seconds (None until an update has been timed).
+
+        The ETA is (env steps left) x (cost of an env step) + updates_left x (cost of an update), each cost
+        measured: an interval of env steps only (the warm-up) times env steps, one of updates only (offline)
+        times updates, and a mixed one times updates net of its env steps. The warm-up's rate alone would say
+        nothing of the updates after it.
+        """
         now = time.time()
         elapsed = max(now - self.clock, 1e-9)
         self.clock = now
+        if env_steps and not updates:
+            self.env_step_cost = elapsed / env_steps
+        elif updates:
+            self.update_cost = max(elapsed - env_steps * (self.env_step_cost or 0.0), 0.0) / updates
         updates_per_s, env_steps_per_s = updates / elapsed, env_steps / elapsed
         self.scalars({"charts/updates_per_s": updates_per_s, "charts/env_steps_per_s": env_steps_per_s}, step)
-        rate = env_steps_per_s if phase == "online" else updates_per_s
-        eta = f"{(total - step) / rate / 60:.1f} min" if rate > 0 else "?"
+        env_steps_left = total - step if phase == "online" else 0
+        eta = None
+        if not updates_left or self.update_cost is not None:
+            eta = env_steps_left * (self.env_step_cost or 0.0) + updates_left * (self.update_cost or 0.0)
+        eta_text = "? (no update timed yet)" if eta is None else f"{eta / 60:.1f} min"
         print(f"[{phase} {step}/{total}] success {self.last_success:.2f}  {updates_per_s:.1f} updates/s  "
-              f"{env_steps_per_s:.1f} env steps/s  ETA {eta}", flush=True)
+              f"{env_steps_per_s:.1f} env steps/s  ETA {eta_text}", flush=True)
+        return eta
 
     def close(self) -> None:
         self.writer.close()
@@ -611,10 +646,9 @@ class Logger:
 # ---- main ----
 def main(args: Args) -> Path:
     device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
+    # torch may count more threads than the cores this process can use
+    torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
     run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not args.resume:
-        (run_dir / "config.json").write_text(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2))
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
@@ -662,10 +696,14 @@ def main(args: Args) -> Path:
     if state.get("finished"):
         print(f"[{ALGO}] {run_dir} already finished: nothing to resume", flush=True)
         return run_dir
+    # the run directory only now: a start that fails on bad input (task, data, checkpoint) leaves none behind
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not args.resume:
+        (run_dir / "config.json").write_text(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2))
     logger = Logger(args, run_dir, state["eval_rows"])
 
     def save_agent(path: Path) -> None:  # offline.pt / final.pt: the agent and what it must match to be loaded
-        save_atomic({"agent": agent_state(agent), "architecture": architecture(args, obs_dim, act_dim),
+        save_atomic({"agent": agent_state(agent), "algo": ALGO, "architecture": architecture(args, obs_dim, act_dim),
                      "args": dataclasses.asdict(args)}, path)
 
     def save_checkpoint() -> None:
@@ -683,7 +721,7 @@ def main(args: Args) -> Path:
             step = state["step"]
             if step % args.log_every == 0 or step == args.offline_steps:
                 logger.scalars(losses, step)
-                logger.progress("offline", step, args.offline_steps, step - last_log, 0)
+                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
                 last_log = step
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
                 logger.eval("offline", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
@@ -723,7 +761,8 @@ def main(args: Args) -> Path:
         if step % args.log_every == 0:
             if updates_since_log:
                 logger.scalars(losses, step)
-            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log)
+            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
+                            args.utd * (args.online_steps - max(step, args.warmup_steps)))
             last_log, updates_since_log = step, 0
         if terminated or truncated:
             state["episode"] += 1
@@ -742,5 +781,4 @@ def main(args: Args) -> Path:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
     main(resolve_args())

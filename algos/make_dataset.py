@@ -62,16 +62,35 @@ def _staged_minari_path(dataset_id: str, force: bool):
         shutil.rmtree(staging, ignore_errors=True)
 
 
+def code_permalink() -> str:
+    """This file at the commit of the checkout it runs from (Minari's code_permalink metadata)."""
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"algos/make_dataset.py at commit {commit}" if commit else "algos/make_dataset.py (not in a git checkout)"
+
+
 def write_minari(dataset_id: str, episodes: list[dict], observation_space, action_space, description: str,
-                 force: bool = False) -> None:
+                 force: bool = False, env=None) -> None:
+    """env: the gymnasium env the episodes were recorded in; its spec is stored, also as the evaluation env's
+    (the env object, not its spec: given a spec, Minari would build the env again and never close it)."""
+    import warnings
+
     import minari
     from minari.data_collector import EpisodeBuffer
 
     buffers = [EpisodeBuffer(id=k, **ep) for k, ep in enumerate(episodes)]
-    with _staged_minari_path(dataset_id, force):
+    with _staged_minari_path(dataset_id, force), warnings.catch_warnings():
+        # Minari asks for a contact e-mail; the project has none to give (the author names the builder instead)
+        warnings.filterwarnings("ignore", message="`author_email` is set to None", category=UserWarning)
         minari.create_dataset_from_buffers(
-            dataset_id, buffers, observation_space=observation_space, action_space=action_space,
-            algorithm_name="algos/make_dataset.py", description=description)
+            dataset_id, buffers, env=env, eval_env=env.spec if env is not None else None,
+            observation_space=observation_space, action_space=action_space, algorithm_name="algos/make_dataset.py",
+            description=description, author="anchor-o2o reference implementations (algos/make_dataset.py)", code_permalink=code_permalink())
 
 
 # ---- PointMaze: planner + PD controller (protocol §4) ----
@@ -142,7 +161,8 @@ def pointmaze_episode(env, maze, rng: np.random.Generator, start, goal, noise: f
 
 def generate_pointmaze(task_name: str, num_transitions: int, seed: int, noise: float = 0.5,
                        degraded_fraction: float = 0.33) -> tuple[list[dict], object]:
-    """Diverse data: random start and goal cells per episode; a share of degraded episodes."""
+    """Diverse data: random start and goal cells per episode; a share of degraded episodes. Returns the
+    episodes and the (closed) gymnasium env that recorded them."""
     task = data.get_task(task_name)
     maze = tuple(row.replace("r", "0").replace("g", "0") for row in task.maze)
     env = data.TaskEnv(task, "minari", train=False)
@@ -157,7 +177,7 @@ def generate_pointmaze(task_name: str, num_transitions: int, seed: int, noise: f
         episodes.append(ep)
         total += len(ep["actions"])
     env.close()
-    return episodes, env.env.observation_space
+    return episodes, env.env
 
 
 def build_pointmaze(task_name: str, num_transitions: int | None = None, seed: int = 0, noise: float = 0.5,
@@ -165,13 +185,13 @@ def build_pointmaze(task_name: str, num_transitions: int | None = None, seed: in
     task = data.get_task(task_name)
     num_transitions = num_transitions or POINTMAZE_SIZES[task_name]
     t0 = time.time()
-    episodes, observation_space = generate_pointmaze(task_name, num_transitions, seed, noise, degraded_fraction)
+    episodes, recording_env = generate_pointmaze(task_name, num_transitions, seed, noise, degraded_fraction)
     import gymnasium as gym
 
     success = np.mean([ep["infos"]["success"].any() for ep in episodes])
-    write_minari(task.default_dataset, episodes, observation_space, gym.spaces.Box(-1.0, 1.0, (2,), np.float32),
+    write_minari(task.default_dataset, episodes, recording_env.observation_space, gym.spaces.Box(-1.0, 1.0, (2,), np.float32),
                  f"{task_name}: planner + PD controller, noise {noise}, degraded share {degraded_fraction}, seed {seed}",
-                 force=force)
+                 force=force, env=recording_env)
     n = sum(len(ep["actions"]) for ep in episodes)
     print(f"[make_dataset] {task.default_dataset}: {len(episodes)} episodes, {n} transitions, "
           f"success fraction {success:.2f}, built in {time.time() - t0:.0f}s -> {data.minari_root() / task.default_dataset}")
@@ -294,7 +314,7 @@ def build_adroit(task_name: str, policy_path: Path | None = None, num_expert: in
     space = gym.spaces.Box(-np.inf, np.inf, (task.obs_dim,), np.float32)
     write_minari(task.default_dataset, episodes, space, gym.spaces.Box(-1.0, 1.0, (task.action_dim,), np.float32),
                  f"{task_name}: {num_expert} DAPG expert episodes (noise = policy std) + {num_bc} BC rollouts "
-                 f"(noise {bc_noise}), binary rewards, seed {seed}", force=force)
+                 f"(noise {bc_noise}), binary rewards, seed {seed}", force=force, env=env.env)
     n = sum(len(ep["actions"]) for ep in episodes)
     print(f"[make_dataset] {task.default_dataset}: expert part {num_expert} episodes, success {expert_success:.2f}; "
           f"BC part {num_bc} episodes, success {bc_success:.2f}; {n} transitions "

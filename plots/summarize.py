@@ -30,6 +30,23 @@ def read_run(run_dir: Path) -> dict:
     return {"dir": run_dir, "config": config, "steps": steps, "success": success}
 
 
+def why_skip(run_dir: Path) -> str | None:
+    """Why run_dir gives no row (None if it does): runs that failed to start, or have not reached the online phase."""
+    if not (run_dir / "config.json").is_file():
+        return "no config.json, so not a run directory of algos/"
+    try:
+        json.loads((run_dir / "config.json").read_text())
+    except json.JSONDecodeError as e:
+        return f"config.json is not valid JSON ({e})"
+    if not (run_dir / "evals.csv").is_file():
+        return "no evals.csv (the run stopped before its first evaluation)"
+    with open(run_dir / "evals.csv") as f:
+        started_online = any(r.get("phase") == "online" and r.get("step") == "0" for r in csv.DictReader(f))
+    if not started_online:
+        return "no online evaluation yet (still in its offline phase?)"
+    return None
+
+
 def metrics(run: dict, online_steps: int, early_fraction: float, final_fraction: float) -> dict:
     steps, success = run["steps"], run["success"]
     if len(steps) == 0 or steps[0] != 0:
@@ -52,8 +69,9 @@ def main() -> None:
     a = p.parse_args()
     groups = defaultdict(list)
     for run_dir in a.runs:
-        if not (run_dir / "evals.csv").exists():
-            print(f"skipping {run_dir}: no evals.csv")
+        problem = why_skip(run_dir)
+        if problem:
+            print(f"skipping {run_dir}: {problem}")
             continue
         run = read_run(run_dir)
         cfg = run["config"]

@@ -12,11 +12,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import os
 import sys
 import time
 from pathlib import Path
 
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the algorithm files set it, before torch loads OpenMP
+
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 
@@ -114,7 +117,8 @@ def main() -> None:
     a = p.parse_args()
     module = importlib.import_module(a.algo)
     device = torch.device(a.device)
-    print(f"{a.algo}.py update step on {device} ({torch.get_num_threads()} threads, torch {torch.__version__})")
+    print(f"{a.algo}.py update step on {device} ({torch.get_num_threads()} threads, OMP_WAIT_POLICY "
+          f"{os.environ['OMP_WAIT_POLICY']}, torch {torch.__version__})")
     configs = {
         # the kitchen paper config: 10 critics 3x512, actor 3x512, batch 512, 10 + 10 + 10 CQL actions
         "kitchen": (module.preset("kitchen-mixed"), 59, 9),

@@ -33,6 +33,10 @@ def minari_cache(tmp_path, monkeypatch):
     assert not leaked, f"maze xml files left in the temp dir: {sorted(leaked)}"
 
 
+# Every algorithm file in algos/; the tests that hold them all to the same promises run on each.
+ALGO_FILES = ["cql", "anchor", "calql"]
+
+
 def needs_dapg():
     return pytest.mark.skipif(not DAPG_DIR.exists(),
                               reason=f"needs the DAPG policies in {DAPG_DIR} (the project's shared/ folder; not in a user's clone)")

@@ -3,7 +3,6 @@
 import csv
 import dataclasses
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -132,6 +131,7 @@ def test_load_offline_skips_pretraining_and_checks_architecture(pointmaze_data, 
     with pytest.raises(SystemExit) as err:
         cql.main(tiny_args(tmp_path, "bad", critic_hidden=(32, 32), load_offline=str(source / "offline.pt")))
     assert "critic_hidden" in str(err.value) and "[16, 16]" in str(err.value) and "[32, 32]" in str(err.value)
+    assert not (tmp_path / "bad").exists()  # a refused start leaves no run directory
     write_minari_for("door-binary")
     with pytest.raises(SystemExit) as err:
         cql.main(tiny_args(tmp_path, "other", env="door-binary", load_offline=str(source / "offline.pt")))
@@ -178,35 +178,65 @@ def test_help_shows_the_values_in_force():
     assert "250000" in out.stdout and "512 512 512" in out.stdout
 
 
-def _cli(run_dir, *extra):
-    """Online checkpoints wait for an episode end: with the 300-step horizon, 700 steps hold two."""
-    flags = []
-    for k, v in {**TINY, "offline_steps": 300, "online_steps": 700, "checkpoint_every": 40, "eval_every": 100,
-                 "offline_eval_every": 100}.items():
-        flags += [f"--{k.replace('_', '-')}", *(map(str, v) if isinstance(v, tuple) else [str(v)])]
-    return [sys.executable, str(ROOT / "algos" / "cql.py"), "--env", "pointmaze-umaze", "--device", "cpu",
-            "--run-dir", str(run_dir), *flags, *extra]
+@pytest.mark.parametrize("num_critics,hidden", [(2, (16, 16)), (2, (16, 16, 16)), (3, (16, 16)), (10, (16, 16, 16))])
+def test_compiled_update_gives_the_eager_losses(num_critics, hidden):
+    """--compile with 2 critics crashed in inductor (a randperm indexing pattern); it must compile at every
+    ensemble size and depth, compute the eager losses on a fixed batch and apply the same update."""
+    import torch._inductor.config
+
+    args = dataclasses.replace(cql.preset("pointmaze-umaze"), num_critics=num_critics, critic_hidden=hidden,
+                               actor_hidden=hidden, cql_n_actions=3)
+    losses, params = {}, {}
+    for mode in ("eager", "compiled"):
+        torch.manual_seed(0)
+        agent = cql.make_agent(args, 3, 2, torch.device("cpu"))
+        update = torch.compile(cql.update_step) if mode == "compiled" else cql.update_step
+        with torch._inductor.config.patch(fallback_random=True):  # eager's random numbers when compiled
+            losses[mode] = update(agent, toy_batch(), 1.0, args)
+        params[mode] = [p.detach().clone() for m in (agent.actor, agent.critic, agent.target_critic) for p in m.parameters()]
+    torch._dynamo.reset()
+    for name, eager in losses["eager"].items():  # fused kernels round differently: ~1e-4 relative seen
+        assert torch.allclose(eager, losses["compiled"][name], rtol=1e-3, atol=1e-4), (name, eager, losses["compiled"][name])
+    torch.manual_seed(0)
+    initial = [p.detach() for m in cql.make_agent(args, 3, 2, torch.device("cpu")).modules().values()
+               if isinstance(m, torch.nn.Module) for p in m.parameters()]
+    # Adam's first step moves each weight by about lr * sign(gradient); where a gradient is ~0 its rounding
+    # can flip that sign, so the two updates agree within 2 lr per weight, and most weights agree exactly.
+    bound = 2 * max(args.actor_lr, args.critic_lr) + 1e-6
+    for eager, compiled, start in zip(params["eager"], params["compiled"], initial):
+        assert (eager - compiled).abs().max() <= bound
+        assert not torch.equal(compiled, start) or torch.equal(eager, start)  # compiled applied the update
+    agree = torch.cat([(e - c).abs().flatten() < 1e-6 for e, c in zip(params["eager"], params["compiled"])]).float()
+    assert agree.mean() > 0.9, agree.mean()
 
 
-@pytest.mark.parametrize("kill_phase", ["offline", "online"])
-def test_resume_after_kill_gives_the_same_evals(pointmaze_data, tmp_path, kill_phase):
-    env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
-    full = tmp_path / "full"
-    subprocess.run(_cli(full), env=env, check=True, capture_output=True, timeout=300)
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen(_cli(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    checkpoint = killed / "checkpoint.pt"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if checkpoint.exists():
-            state = torch.load(checkpoint, weights_only=False)["state"]
-            if state["phase"] == kill_phase and state["step"] > 0:
-                break
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run ended before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert 0 < state["step"] < (300 if kill_phase == "offline" else 700)
-    subprocess.run([sys.executable, str(ROOT / "algos" / "cql.py"), "--resume", str(killed)], env=env, check=True,
-                   capture_output=True, timeout=300)
-    assert read_evals(killed) == read_evals(full)
+def test_random_members():
+    torch.manual_seed(0)
+    two_of_ten = cql.random_members(10, 2, torch.device("cpu"))
+    assert two_of_ten.shape == (2,) and len(set(two_of_ten.tolist())) == 2
+    assert cql.random_members(2, 2, torch.device("cpu")) is None  # all members: no index for inductor to trip on
+    after = torch.rand(1)
+    torch.manual_seed(0)
+    torch.randperm(10)
+    assert torch.equal(after, torch.rand(1))  # and nothing drawn for them
+
+
+def test_eta_counts_the_updates_after_the_warmup(tmp_path, monkeypatch):
+    """Online: 1,000 warm-up steps at 1 ms, then 2 ms per update at UTD 1. At step 2,000 of 15,000 (warm-up
+    1,000) the 13,000 steps and updates left take 13,000 x 3 ms = 39 s; the warm-up rate alone said 13 s."""
+    clock = [100.0]
+    monkeypatch.setattr(cql.time, "time", lambda: clock[0])
+    args = tiny_args(tmp_path)
+    Path(args.run_dir).mkdir(parents=True)
+    logger = cql.Logger(args, Path(args.run_dir), [])
+    clock[0] += 1000 * 0.001
+    assert logger.progress("online", 1000, 15_000, 0, 1000, 14_000) is None  # no update timed yet: no guess
+    clock[0] += 1000 * (0.001 + 0.002)
+    assert logger.progress("online", 2000, 15_000, 1000, 1000, 13_000) == pytest.approx(39.0)
+    # the offline phase times updates; a warm-up after it then has an ETA for the updates to come
+    offline = cql.Logger(args, Path(args.run_dir), [])
+    clock[0] += 500 * 0.004
+    assert offline.progress("offline", 500, 1000, 500, 0, 500) == pytest.approx(2.0)
+    clock[0] += 100 * 0.001
+    assert offline.progress("online", 100, 1000, 0, 100, 800) == pytest.approx(900 * 0.001 + 800 * 0.004)
+    logger.close(), offline.close()

@@ -1,9 +1,14 @@
 """The CQL family: algos/anchor.py and algos/calql.py against algos/cql.py."""
 
 import dataclasses
+import importlib
 import math
+import os
 import re
+import signal
 import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -13,7 +18,7 @@ import anchor
 import calql
 import cql
 import data
-from conftest import ROOT, tiny_args
+from conftest import ALGO_FILES, ROOT, TINY, tiny_args
 from test_cql import read_evals, toy_batch
 from test_data import write_minari_for
 
@@ -27,7 +32,7 @@ def section(path, banner):
     return match.group(1)
 
 
-@pytest.mark.parametrize("other", ["anchor.py", "calql.py"])
+@pytest.mark.parametrize("other", [f"{algo}.py" for algo in ALGO_FILES if algo != "cql"])
 def test_shared_sections_are_byte_identical(other):
     for banner in ("networks", "checkpoints and logging"):
         assert section(ALGOS / "cql.py", banner) == section(ALGOS / other, banner), banner
@@ -40,6 +45,105 @@ def test_diff_against_cql_stays_small(other, limit):
     out = subprocess.run(["diff", str(ALGOS / "cql.py"), str(ALGOS / other)], capture_output=True, text=True).stdout
     changed = sum(line.startswith(("<", ">")) for line in out.splitlines())
     assert 0 < changed <= limit, changed
+
+
+# ---- every algorithm file ----
+def _cli(algo, run_dir, *extra):
+    """Online checkpoints wait for an episode end: with the 300-step horizon, 700 steps hold two."""
+    flags = []
+    for k, v in {**TINY, "offline_steps": 300, "online_steps": 700, "checkpoint_every": 40, "eval_every": 100,
+                 "offline_eval_every": 100}.items():
+        flags += [f"--{k.replace('_', '-')}", *(map(str, v) if isinstance(v, tuple) else [str(v)])]
+    return [sys.executable, str(ALGOS / f"{algo}.py"), "--env", "pointmaze-umaze", "--device", "cpu",
+            "--run-dir", str(run_dir), *flags, *extra]
+
+
+def assert_same_tensors(a, b, where=""):
+    """Bitwise equality of two nested checkpoint structures (dicts, lists, tensors, numbers)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_same_tensors(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for k, (x, y) in enumerate(zip(a, b)):
+            assert_same_tensors(x, y, f"{where}/{k}")
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    else:
+        assert a == b, where
+
+
+@pytest.mark.parametrize("algo,kill_phase", [("cql", "offline")] + [(algo, "online") for algo in ALGO_FILES])
+def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, kill_phase):
+    """Killed and resumed, a run writes the uninterrupted run's evals.csv and ends with its weights, bit for bit
+    (at these sizes every evaluation is success 0, so evals.csv alone cannot see a diverged run)."""
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
+    full = tmp_path / "full"
+    subprocess.run(_cli(algo, full), env=env, check=True, capture_output=True, timeout=300)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_cli(algo, killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoint = killed / "checkpoint.pt"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if checkpoint.exists():
+            try:
+                state = torch.load(checkpoint, weights_only=False)["state"]
+            except (EOFError, RuntimeError):  # caught between the write and the rename
+                continue
+            if state["phase"] == kill_phase and state["step"] > 0:
+                break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert 0 < state["step"] < (300 if kill_phase == "offline" else 700)
+    subprocess.run([sys.executable, str(ALGOS / f"{algo}.py"), "--resume", str(killed)], env=env, check=True,
+                   capture_output=True, timeout=300)
+    assert read_evals(killed) == read_evals(full)
+    final = [torch.load(run / "final.pt", weights_only=False)["agent"] for run in (full, killed)]
+    assert_same_tensors(*final)
+
+
+@pytest.mark.parametrize("algo", ALGO_FILES)
+def test_a_refused_start_leaves_no_run_directory(pointmaze_data, tmp_path, algo, monkeypatch):
+    module = importlib.import_module(algo)
+    monkeypatch.setattr(data, "_network_reachable", lambda *a, **k: False)
+    bad_starts = {
+        "missing-minari-dataset": dict(env="door-binary"),  # not in the test's empty cache, and no network
+        "missing-dataset-file": dict(dataset=str(tmp_path / "nope.hdf5")),
+        "missing-offline-checkpoint": dict(load_offline=str(tmp_path / "nope.pt")),
+        "bad-maze-goal": dict(maze_goal=(0, 0)),
+    }
+    for name, overrides in bad_starts.items():
+        with pytest.raises(SystemExit) as err:
+            module.main(tiny_args(module, tmp_path, name, **overrides))
+        assert str(err.value), name
+        assert not (tmp_path / name).exists(), f"{name}: {err.value}"
+    sys.path.insert(0, str(ROOT / "plots"))
+    import summarize
+
+    (tmp_path / "started-and-stopped").mkdir()
+    (tmp_path / "started-and-stopped" / "config.json").write_text('{"algo": "cql", "env": "pointmaze-umaze"}')
+    monkeypatch.setattr(sys, "argv", ["summarize.py", str(tmp_path / "started-and-stopped"), str(tmp_path / "empty")])
+    (tmp_path / "empty").mkdir()
+    summarize.main()  # skips both with a reason instead of failing
+
+
+@pytest.mark.parametrize("algo", ALGO_FILES)
+def test_openmp_threads_sleep_when_idle_unless_the_user_says_otherwise(algo):
+    """Spin-waiting OpenMP threads made two runs side by side 36x slower: each file sets OMP_WAIT_POLICY
+    before torch loads OpenMP, and leaves a value the user set alone."""
+    probe = (f"import sys; sys.path.insert(0, {str(ALGOS)!r}); import {algo}, os; "
+             "print(os.environ['OMP_WAIT_POLICY'])")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "PASSIVE", out.stderr
+    out = subprocess.run([sys.executable, "-c", probe], env={**env, "OMP_WAIT_POLICY": "ACTIVE"}, capture_output=True,
+                         text=True, timeout=120)
+    assert out.stdout.strip() == "ACTIVE", out.stderr
+    text = (ALGOS / f"{algo}.py").read_text()
+    assert text.index('os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")') < text.index("import torch")
 
 
 # ---- ANCHOR ----
@@ -139,9 +243,9 @@ class FakeCritic:
 
     def __call__(self, obs, action, members=None, detach_params=False):
         n_total = obs.shape[0]
-        q = torch.full((len(members), n_total), -100.0)
+        q = torch.full((self.num_critics if members is None else len(members), n_total), -100.0)
         per_state = 3 * self.n
-        q.view(len(members), -1, per_state)[..., : self.n] = 0.0
+        q.view(q.shape[0], -1, per_state)[..., : self.n] = 0.0
         return q
 
 

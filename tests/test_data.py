@@ -293,9 +293,9 @@ def test_pointmaze_noiseless_controller_reaches_goal(task_name):
 
 
 def test_pointmaze_build_is_reproducible_and_has_failures():
-    a, _ = make_dataset.generate_pointmaze("pointmaze-medium", 4000, seed=3)
-    b, _ = make_dataset.generate_pointmaze("pointmaze-medium", 4000, seed=3)
-    c, _ = make_dataset.generate_pointmaze("pointmaze-medium", 4000, seed=4)
+    a, *_ = make_dataset.generate_pointmaze("pointmaze-medium", 4000, seed=3)
+    b, *_ = make_dataset.generate_pointmaze("pointmaze-medium", 4000, seed=3)
+    c, *_ = make_dataset.generate_pointmaze("pointmaze-medium", 4000, seed=4)
     assert len(a) == len(b)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x["actions"], y["actions"])
@@ -355,3 +355,18 @@ def test_maze_start_and_goal_can_be_moved():
     env.close()
     with pytest.raises(ValueError, match=r"cell \(0, 0\) is a wall.*free cells: \[\(1, 1\)"):
         data.make_env("pointmaze-medium", goal_cell=(0, 0))
+
+
+def test_dataset_build_is_quiet_and_records_its_env(minari_cache):
+    """A new user's first build used to print five Minari UserWarnings (author, code link, env spec, ...)."""
+    import warnings
+
+    import minari
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=600, seed=0)
+    assert not [w for w in caught if issubclass(w.category, UserWarning)], [str(w.message) for w in caught]
+    dataset = minari.load_dataset("generated/pointmaze-umaze-v0")
+    assert dataset.spec.env_spec.id == "PointMaze_UMaze-v3"
+    assert "make_dataset.py" in dataset.storage.metadata["code_permalink"]
