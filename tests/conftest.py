@@ -34,7 +34,7 @@ def minari_cache(tmp_path, monkeypatch):
 
 
 # Every algorithm file in algos/; the tests that hold them all to the same promises run on each.
-ALGO_FILES = ["cql", "anchor", "calql"]
+ALGO_FILES = ["cql", "anchor", "calql", "sac", "wsrl", "porl"]
 
 
 def needs_dapg():
@@ -52,7 +52,9 @@ def tiny_args(module, tmp_path, name="run", **overrides):
     """The module's preset for a task (default pointmaze-umaze) shrunk to TINY, writing to tmp_path/name."""
     import dataclasses
 
-    args = dataclasses.replace(module.preset(overrides.pop("env", "pointmaze-umaze")), **TINY)
+    fields = {f.name for f in dataclasses.fields(module.Args)}  # sac.py has no offline or CQL settings
+    args = dataclasses.replace(module.preset(overrides.pop("env", "pointmaze-umaze")),
+                               **{k: v for k, v in TINY.items() if k in fields})
     return dataclasses.replace(args, run_dir=str(tmp_path / name), device="cpu", **overrides)
 
 

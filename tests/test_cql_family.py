@@ -32,28 +32,44 @@ def section(path, banner):
     return match.group(1)
 
 
-@pytest.mark.parametrize("other", [f"{algo}.py" for algo in ALGO_FILES if algo != "cql"])
+# The file whose "replay and evaluation" section each file's must equal: Cal-QL's buffer holds MC returns.
+REPLAY_REFERENCE = {"anchor": "cql", "calql": None, "sac": "cql", "wsrl": "calql", "porl": "cql"}
+
+
+@pytest.mark.parametrize("other", [algo for algo in ALGO_FILES if algo != "cql"])
 def test_shared_sections_are_byte_identical(other):
     for banner in ("networks", "checkpoints and logging"):
-        assert section(ALGOS / "cql.py", banner) == section(ALGOS / other, banner), banner
-    if other == "anchor.py":
-        assert section(ALGOS / "cql.py", "replay and evaluation") == section(ALGOS / other, "replay and evaluation")
+        assert section(ALGOS / "cql.py", banner) == section(ALGOS / f"{other}.py", banner), banner
+    if REPLAY_REFERENCE[other]:
+        reference = ALGOS / f"{REPLAY_REFERENCE[other]}.py"
+        assert section(reference, "replay and evaluation") == section(ALGOS / f"{other}.py", "replay and evaluation")
 
 
-@pytest.mark.parametrize("other,limit", [("anchor.py", 120), ("calql.py", 160)])
-def test_diff_against_cql_stays_small(other, limit):
-    out = subprocess.run(["diff", str(ALGOS / "cql.py"), str(ALGOS / other)], capture_output=True, text=True).stdout
+# sac.py's diff is mostly the deleted CQL term and offline phase: its additions are held to 40 lines.
+@pytest.mark.parametrize("base,other,limit,added_limit", [("cql", "anchor", 120, 120), ("cql", "calql", 160, 160),
+                                                          ("cql", "sac", 170, 40), ("calql", "wsrl", 120, 120),
+                                                          ("cql", "porl", 120, 120)])
+def test_diff_against_the_base_file_stays_small(base, other, limit, added_limit):
+    out = subprocess.run(["diff", str(ALGOS / f"{base}.py"), str(ALGOS / f"{other}.py")], capture_output=True,
+                         text=True).stdout
     changed = sum(line.startswith(("<", ">")) for line in out.splitlines())
-    assert 0 < changed <= limit, changed
+    added = sum(line.startswith(">") for line in out.splitlines())
+    assert 0 < changed <= limit and added <= added_limit, (changed, added)
 
 
 # ---- every algorithm file ----
+# Per file: the flags that make the tiny run exercise its own stages (porl's pre-sample, then SAC).
+TINY_EXTRA = {"wsrl": dict(online_batch_size=64), "porl": dict(presample_steps=350)}
+
+
 def _cli(algo, run_dir, *extra):
     """Online checkpoints wait for an episode end: with the 300-step horizon, 700 steps hold two."""
+    fields = {f.name for f in dataclasses.fields(importlib.import_module(algo).Args)}
     flags = []
     for k, v in {**TINY, "offline_steps": 300, "online_steps": 700, "checkpoint_every": 40, "eval_every": 100,
-                 "offline_eval_every": 100}.items():
-        flags += [f"--{k.replace('_', '-')}", *(map(str, v) if isinstance(v, tuple) else [str(v)])]
+                 "offline_eval_every": 100, **TINY_EXTRA.get(algo, {})}.items():
+        if k in fields:
+            flags += [f"--{k.replace('_', '-')}", *(map(str, v) if isinstance(v, tuple) else [str(v)])]
     return [sys.executable, str(ALGOS / f"{algo}.py"), "--env", "pointmaze-umaze", "--device", "cpu",
             "--run-dir", str(run_dir), *flags, *extra]
 
@@ -109,12 +125,13 @@ def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, ki
 def test_a_refused_start_leaves_no_run_directory(pointmaze_data, tmp_path, algo, monkeypatch):
     module = importlib.import_module(algo)
     monkeypatch.setattr(data, "_network_reachable", lambda *a, **k: False)
-    bad_starts = {
-        "missing-minari-dataset": dict(env="door-binary"),  # not in the test's empty cache, and no network
-        "missing-dataset-file": dict(dataset=str(tmp_path / "nope.hdf5")),
-        "missing-offline-checkpoint": dict(load_offline=str(tmp_path / "nope.pt")),
-        "bad-maze-goal": dict(maze_goal=(0, 0)),
-    }
+    bad_starts = {"bad-maze-goal": dict(maze_goal=(0, 0))}
+    if hasattr(module.Args, "dataset"):  # sac.py reads no dataset and loads no checkpoint
+        bad_starts.update({
+            "missing-minari-dataset": dict(env="door-binary"),  # not in the test's empty cache, and no network
+            "missing-dataset-file": dict(dataset=str(tmp_path / "nope.hdf5")),
+            "missing-offline-checkpoint": dict(load_offline=str(tmp_path / "nope.pt")),
+        })
     for name, overrides in bad_starts.items():
         with pytest.raises(SystemExit) as err:
             module.main(tiny_args(module, tmp_path, name, **overrides))
