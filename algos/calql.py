@@ -177,7 +177,7 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         raise SystemExit(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
     args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
     if args.num_critics < 2:
-        raise SystemExit(f"--num-critics {args.num_critics}: at least 2 (the TD target draws 2 members)")
+        raise SystemExit(f"--num-critics {args.num_critics}: at least 2 (the targets draw 2 members)")
     if args.resume:  # an interrupted run continues with the settings it started with
         if not (Path(args.resume) / "config.json").exists():
             raise SystemExit(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")

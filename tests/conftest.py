@@ -34,7 +34,7 @@ def minari_cache(tmp_path, monkeypatch):
 
 
 # Every algorithm file in algos/; the tests that hold them all to the same promises run on each.
-ALGO_FILES = ["cql", "anchor", "calql", "sac", "wsrl", "porl"]
+ALGO_FILES = ["cql", "anchor", "calql", "sac", "wsrl", "porl", "iql"]
 
 
 def needs_dapg():

@@ -33,7 +33,7 @@ def section(path, banner):
 
 
 # The file whose "replay and evaluation" section each file's must equal: Cal-QL's buffer holds MC returns.
-REPLAY_REFERENCE = {"anchor": "cql", "calql": None, "sac": "cql", "wsrl": "calql", "porl": "cql"}
+REPLAY_REFERENCE = {"anchor": "cql", "calql": None, "sac": "cql", "wsrl": "calql", "porl": "cql", "iql": "cql"}
 
 
 @pytest.mark.parametrize("other", [algo for algo in ALGO_FILES if algo != "cql"])
@@ -48,7 +48,7 @@ def test_shared_sections_are_byte_identical(other):
 # sac.py's diff is mostly the deleted CQL term and offline phase: its additions are held to 40 lines.
 @pytest.mark.parametrize("base,other,limit,added_limit", [("cql", "anchor", 120, 120), ("cql", "calql", 160, 160),
                                                           ("cql", "sac", 170, 40), ("calql", "wsrl", 120, 120),
-                                                          ("cql", "porl", 120, 120)])
+                                                          ("cql", "porl", 120, 120), ("cql", "iql", 250, 250)])
 def test_diff_against_the_base_file_stays_small(base, other, limit, added_limit):
     out = subprocess.run(["diff", str(ALGOS / f"{base}.py"), str(ALGOS / f"{other}.py")], capture_output=True,
                          text=True).stdout

@@ -1,0 +1,787 @@
+"""IQL: Implicit Q-Learning (Kostrikov et al., ICLR 2022), offline pretraining then online fine-tuning
+with the same losses on the online buffer only (protocol §6), optionally with ANCHOR's KL term (§5.4).
+
+Relative to cql.py: no CQL term, no entropy temperature. V is fitted by expectile regression to the min of
+2 random target members' Q(s, a_data), every critic member to r + gamma (1 - d) V(s'), and the actor (a
+Gaussian without tanh, clipped to the action box when acting) by advantage-weighted regression, weights
+exp(awr_temperature (Q - V)) clipped at 100. --beta0 > 0 adds anchor.py's online KL term. Constant
+learning rates: no schedule restarts at the online phase.
+
+  python algos/iql.py --env pen-binary --beta0 5 --t-kl 320000     # the thesis's IQL + KL variant
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+# Before torch loads OpenMP: idle OpenMP threads sleep instead of spin-waiting, so that runs side by side
+# do not slow each other down (36x measured on 2 cores; README, Speed). A value the user set wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+import tyro  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import data  # noqa: E402
+
+ALGO = "iql"
+
+
+# ---- config ----
+@dataclass
+class Args:
+    # GENERAL
+    env: str = "pointmaze-umaze"
+    """task name; `python algos/data.py` lists the 12 tasks"""
+    seed: int = 0
+    """seed of torch, the batches and the env resets"""
+    dataset: Optional[str] = None
+    """Minari id, D4RL .hdf5 path or AWAC .npy paths (comma-separated); default: the task's dataset"""
+    run_dir: Optional[str] = None
+    """where the run writes its files; default runs/{env}__{algo}__s{seed}__{time}"""
+    resume: Optional[str] = None
+    """RUN_DIR of an interrupted run to continue from its last checkpoint (its config.json is used)"""
+    load_offline: Optional[str] = None
+    """an offline.pt to start from: skips the offline phase"""
+    device: str = "auto"
+    """torch device; auto picks cuda when available"""
+    compile: bool = False
+    """torch.compile the update step"""
+    threads: int = 0
+    """CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N"""
+    track: bool = False
+    """also log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project: str = "anchor-o2o"
+    """W&B project, with --track"""
+    maze_start: Optional[tuple[int, int]] = None
+    """maze tasks: (row, column) of the fixed start cell online and in evaluation; default the task's"""
+    maze_goal: Optional[tuple[int, int]] = None
+    """maze tasks: (row, column) of the fixed goal cell; default the task's (a pair far apart)"""
+    # TRAINING
+    offline_steps: int = 10_000
+    """offline gradient steps"""
+    online_steps: int = 15_000
+    """online env steps (the warm-up included)"""
+    batch_size: int = 256
+    """transitions per gradient step"""
+    utd: int = 1
+    """gradient steps per online env step (update-to-data ratio)"""
+    warmup_steps: int = 2_000
+    """online steps collected by the frozen pretrained policy before the first online update"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """target network soft-update rate"""
+    actor_lr: float = 1e-4
+    """actor Adam learning rate"""
+    critic_lr: float = 3e-4
+    """critic Adam learning rate"""
+    temperature_lr: float = 1e-4
+    """entropy temperature Adam learning rate"""
+    init_temperature: float = 1.0
+    """initial entropy temperature (target entropy is -|A|)"""
+    # NETWORK
+    num_critics: int = 2
+    """Q-ensemble size"""
+    critic_hidden: tuple[int, ...] = (128, 128)
+    """hidden sizes of each critic member (LayerNorm + ReLU)"""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """hidden sizes of the actor (LayerNorm + ReLU)"""
+    # LOGGING
+    eval_every: int = 2_500
+    """online env steps between evaluations (and one at online step 0)"""
+    eval_episodes: int = 10
+    """episodes per evaluation (deterministic actions, separate eval env)"""
+    offline_eval_every: int = 5_000
+    """offline gradient steps between evaluations during pretraining (0: none)"""
+    log_every: int = 1_000
+    """steps between TensorBoard scalars and the progress line"""
+    checkpoint_every: int = 5_000
+    """steps between resumable checkpoints (online: at the next episode end)"""
+    offline_ratio: float = 0.0
+    """share of offline transitions in online batches (0: no offline replay, the thesis's setting)"""
+    # IQL SPECIFIC
+    expectile: float = 0.9
+    """expectile tau of the value regression (protocol §6: antmaze 0.9, adroit and kitchen 0.7)"""
+    awr_temperature: float = 10.0
+    """inverse temperature beta of the advantage weights exp(beta (Q - V)) (antmaze 10, adroit and kitchen 0.5)"""
+    actor_dropout: float = 0.0
+    """dropout after each hidden layer of the actor, in training only (adroit and kitchen 0.1)"""
+    beta0: float = 0.0
+    """online KL weight beta_0 toward the frozen offline actor (0: plain IQL; thesis §5.4: 5.0)"""
+    t_kl: int = 320_000
+    """KL annealing interval T_KL in online env steps (thesis §5.4: 320K)"""
+    kl_schedule: Literal["linear", "constant"] = "linear"
+    """linear: beta_0 max(1 - t/T_KL, 0), as anchor.py; constant: beta_0 throughout"""
+
+
+# Protocol §5 per domain; the pointmaze preset is a project choice that is fast on 2 CPU cores.
+PRESETS = {
+    "antmaze": dict(offline_steps=1_000_000, online_steps=400_000, batch_size=512, warmup_steps=5_000, num_critics=10,
+                    critic_hidden=(256, 256, 256, 256), actor_hidden=(256, 256), alpha_off=5.0, cql_n_actions=10,
+                    cql_importance_sample=True, cql_lagrange=True, max_target_backup=True, eval_every=5_000,
+                    eval_episodes=20, offline_eval_every=100_000, log_every=5_000, checkpoint_every=50_000),
+    "adroit": dict(offline_steps=40_000, online_steps=400_000, batch_size=512, warmup_steps=5_000, num_critics=10,
+                   critic_hidden=(512, 512, 512), actor_hidden=(512, 512), alpha_off=1.0, cql_n_actions=10,
+                   cql_importance_sample=True, eval_every=5_000, eval_episodes=20, offline_eval_every=10_000,
+                   log_every=5_000, checkpoint_every=50_000),
+    "kitchen": dict(offline_steps=250_000, online_steps=400_000, batch_size=512, warmup_steps=5_000, num_critics=10,
+                    critic_hidden=(512, 512, 512), actor_hidden=(512, 512, 512), alpha_off=5.0, cql_n_actions=10,
+                    cql_importance_sample=False, eval_every=5_000, eval_episodes=20, offline_eval_every=50_000,
+                    log_every=5_000, checkpoint_every=50_000),
+    "pointmaze": dict(),  # the Args defaults above
+}
+TASK_PRESETS = {
+    "door-binary": dict(utd=16),  # the WSRL setting the thesis kept (Table C.1)
+    # a mid-distance pair: the far (1,1)->(6,6) is not solved within a CPU budget (0/10 after 18K updates)
+    "pointmaze-medium": dict(offline_steps=18_000, online_steps=12_000, tau=0.005, maze_goal=(4, 4)),
+    "pointmaze-large": dict(offline_steps=30_000, online_steps=30_000, tau=0.005),
+}
+
+
+IQL_PRESETS = {domain: dict(expectile=e, awr_temperature=t, actor_dropout=d) for domain, (e, t, d) in {
+    "antmaze": (0.9, 10.0, 0.0), "adroit": (0.7, 0.5, 0.1), "kitchen": (0.7, 0.5, 0.1),  # protocol §6
+    "pointmaze": (0.9, 10.0, 0.0)}.items()}  # antmaze's, for the other sparse-goal mazes: a project choice
+
+
+def preset(env: str) -> Args:
+    """Args with the task's protocol defaults filled in: the CQL family's, less the CQL settings, and IQL's."""
+    task = data.get_task(env)
+    values = {**PRESETS[task.domain], **TASK_PRESETS.get(env, {}), **IQL_PRESETS[task.domain]}
+    fields = {f.name for f in dataclasses.fields(Args)}
+    return Args(env=env, **{k: v for k, v in values.items() if k in fields})
+
+
+def resolve_args(argv: list[str] | None = None) -> Args:
+    """Parse flags over the preset of --env, so that --help shows the values in force."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    env = Args.env
+    for k, a in enumerate(argv):
+        if a == "--env" and k + 1 < len(argv):
+            env = argv[k + 1]
+        elif a.startswith("--env="):
+            env = a.split("=", 1)[1]
+    if env not in data.TASKS:
+        raise SystemExit(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
+    args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
+    if args.num_critics < 2:
+        raise SystemExit(f"--num-critics {args.num_critics}: at least 2 (the targets draw 2 members)")
+    if args.resume:  # an interrupted run continues with the settings it started with
+        if not (Path(args.resume) / "config.json").exists():
+            raise SystemExit(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
+        config = json.loads((Path(args.resume) / "config.json").read_text())
+        config.pop("algo")
+        for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
+            config[key] = tuple(config[key]) if config[key] is not None else None
+        args = Args(**{**config, "resume": args.resume, "device": args.device, "threads": args.threads})
+    return args
+
+
+# ---- networks ----
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy: MLP (LayerNorm, ReLU) -> mean and log-std."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        layers, d = [], obs_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()]
+            d = h
+        self.trunk = nn.Sequential(*layers)
+        self.mean = nn.Linear(d, act_dim)
+        self.log_std = nn.Linear(d, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(obs)
+        return self.mean(h), self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised actions and their log-probabilities: [B, (n,) A] and [B, (n)]."""
+        return self.sample_from(*self(obs), num_samples)
+
+    @staticmethod
+    def sample_from(mean: torch.Tensor, log_std: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        if num_samples is not None:
+            mean, log_std = (x.unsqueeze(1).expand(-1, num_samples, -1) for x in (mean, log_std))
+        # randn of the shape, not randn_like of an expanded tensor: the same numbers in eager mode, and
+        # compiled code (with inductor's fallback_random) draws them in the same order, so the two can be compared
+        eps = torch.randn(mean.shape, device=mean.device, dtype=mean.dtype)
+        pre_tanh = mean + log_std.exp() * eps
+        # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)) for stability
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
+        return torch.tanh(pre_tanh), log_prob
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        return torch.tanh(self(obs)[0]) if deterministic else self.sample(obs)[0]
+
+
+class CriticEnsemble(nn.Module):
+    """num_critics Q-networks on concat(s, a) held as stacked weights: one batched matmul per layer."""
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int):
+        super().__init__()
+        sizes = (in_dim, *hidden, 1)
+        self.num_critics = num_critics
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = 1.0 / math.sqrt(fan_in)  # the nn.Linear default, per member
+            self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
+        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden])
+        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden])
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
+                detach_params: bool = False) -> torch.Tensor:
+        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N].
+
+        detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta).
+        """
+        params = [list(p) for p in (self.weights, self.biases, self.norm_scales, self.norm_shifts)]
+        if members is not None:
+            params = [[p[members] for p in group] for group in params]
+        if detach_params:
+            params = [[p.detach() for p in group] for group in params]
+        weights, biases, scales, shifts = params
+        x = torch.cat([obs, action], -1)
+        x = x.unsqueeze(0).expand(weights[0].shape[0], *x.shape)  # [M, N, in]
+        for k, (w, b) in enumerate(zip(weights, biases)):
+            x = torch.baddbmm(b, x, w)  # [M, N, out]
+            if k < len(scales):
+                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:]), scales[k]).relu_()
+        return x.squeeze(-1)
+
+
+@dataclass
+class Agent:
+    actor: Actor
+    critic: CriticEnsemble
+    target_critic: CriticEnsemble
+    log_temperature: torch.Tensor  # learnable log of the entropy temperature
+    log_cql_multiplier: torch.Tensor  # Lagrange multiplier of the CQL gap (used with --cql-lagrange)
+    actor_optimizer: torch.optim.Optimizer
+    critic_optimizer: torch.optim.Optimizer
+    temperature_optimizer: torch.optim.Optimizer
+    multiplier_optimizer: torch.optim.Optimizer
+
+    def modules(self) -> dict[str, object]:
+        """Everything a checkpoint stores."""
+        return {k: getattr(self, k) for k in (
+            "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer", "temperature_optimizer",
+            "multiplier_optimizer")}
+
+
+def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
+    actor = Actor(obs_dim, act_dim, args.actor_hidden).to(device)
+    critic = CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics).to(device)
+    target_critic = CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics).to(device)
+    target_critic.load_state_dict(critic.state_dict())
+    target_critic.requires_grad_(False)
+    log_temperature = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
+    log_cql_multiplier = torch.zeros((), device=device, requires_grad=True)
+    return Agent(
+        actor, critic, target_critic, log_temperature, log_cql_multiplier,
+        torch.optim.Adam(actor.parameters(), lr=args.actor_lr, foreach=True),
+        torch.optim.Adam(critic.parameters(), lr=args.critic_lr, foreach=True),
+        torch.optim.Adam([log_temperature], lr=args.temperature_lr),
+        torch.optim.Adam([log_cql_multiplier], lr=args.critic_lr),
+    )
+
+
+# ---- algorithm ----
+def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
+    """k distinct members drawn at random; None (all members, nothing drawn) when k >= num_critics.
+
+    The losses that use them are symmetric in the members (a min, a sum), so all members in their own order
+    give what any order gives. Indexing by a full permutation tripped inductor's randperm-index pattern
+    (torch 2.13: --compile crashed with 2 critics), and a permutation drawn but unused is dropped by the
+    compiler, which would leave compiled and eager runs on different random streams.
+    """
+    return torch.randperm(num_critics, device=device)[:k] if k < num_critics else None
+
+
+class GaussianActor(Actor):
+    """The shared actor as a Gaussian without tanh, dropout in training; acting drops nothing and clips."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], dropout: float):
+        super().__init__(obs_dim, act_dim, hidden)
+        if dropout > 0:  # a Dropout after each ReLU
+            self.trunk = nn.Sequential(*[m for layer in self.trunk
+                                         for m in ([layer, nn.Dropout(dropout)] if isinstance(layer, nn.ReLU) else [layer])])
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        training = self.training
+        mean, log_std = self.eval()(obs)
+        self.train(training)
+        action = mean if deterministic else mean + log_std.exp() * torch.randn(mean.shape, device=mean.device)
+        return action.clamp(-1.0, 1.0)
+
+
+@dataclass
+class IQLAgent(Agent):
+    value: CriticEnsemble = None  # V(s): a 1-member ensemble on the state alone (an action of width 0)
+    value_optimizer: torch.optim.Optimizer = None
+
+    def modules(self) -> dict[str, object]:
+        return {**super().modules(), "value": self.value, "value_optimizer": self.value_optimizer}
+
+
+def make_iql_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> IQLAgent:
+    """The shared agent (its temperature unused: IQL has no entropy term) with IQL's actor and V."""
+    agent = IQLAgent(**vars(make_agent(args, obs_dim, act_dim, device)))
+    agent.actor = GaussianActor(obs_dim, act_dim, args.actor_hidden, args.actor_dropout).to(device)
+    agent.actor_optimizer = torch.optim.Adam(agent.actor.parameters(), lr=args.actor_lr, foreach=True)
+    agent.value = CriticEnsemble(obs_dim, args.critic_hidden, 1).to(device)
+    agent.value_optimizer = torch.optim.Adam(agent.value.parameters(), lr=args.critic_lr, foreach=True)
+    return agent
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """|tau - 1(diff < 0)| diff^2 for diff = target - V: tau 0.5 is half the squared error, tau -> 1 fits the max."""
+    return (expectile - (diff < 0).float()).abs() * diff.pow(2)
+
+
+def value_loss(agent: IQLAgent, obs: torch.Tensor, q_target: torch.Tensor,
+               args: Args) -> tuple[torch.Tensor, torch.Tensor]:
+    """Expectile regression of V(s) on q_target [B]; also the advantage q_target - V(s) [B], without gradient."""
+    v = agent.value(obs, obs[:, :0])[0]  # [B]; V takes an action of width 0
+    return expectile_loss(q_target - v, args.expectile).mean(), (q_target - v).detach()
+
+
+def q_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], next_v: torch.Tensor, args: Args) -> torch.Tensor:
+    """Every member's squared error against r + gamma (1 - d) V(s'): mean over the batch, summed over members."""
+    target = batch["rewards"] + args.gamma * (1.0 - batch["terminals"]) * next_v  # [B]
+    return (agent.critic(batch["obs"], batch["actions"]) - target).pow(2).mean(1).sum()
+
+
+def gaussian_kl(mean: torch.Tensor, log_std: torch.Tensor, mean_off: torch.Tensor, log_std_off: torch.Tensor) -> torch.Tensor:
+    """KL(N(mean, std) || N(mean_off, std_off)) of diagonal Gaussians, summed over action dims: [B] (anchor.py's;
+    no tanh here, so it is the KL of the policies themselves)."""
+    var_ratio = (2 * (log_std - log_std_off)).exp()
+    return (log_std_off - log_std + 0.5 * (var_ratio + ((mean - mean_off) / log_std_off.exp()).pow(2)) - 0.5).sum(-1)
+
+
+def actor_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], advantage: torch.Tensor, args: Args,
+               offline_actor: Actor | None, kl_weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Advantage-weighted regression -E[min(exp(beta A), 100) log pi(a_data|s)] + beta_t KL(pi || pi_off) (thesis
+    §5.4). The advantage carries no gradient, so the loss reaches neither Q nor V. Also the weights [B] and the KL."""
+    weights = (args.awr_temperature * advantage).exp().clamp(max=100.0)  # [B], IQL's clip
+    mean, log_std = agent.actor(batch["obs"])
+    z = (batch["actions"] - mean) / log_std.exp()
+    log_prob = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)  # of the unsquashed Gaussian: [B]
+    loss = -(weights * log_prob).mean()
+    kl = torch.zeros((), device=advantage.device)
+    if offline_actor is not None:
+        with torch.no_grad():
+            mean_off, log_std_off = offline_actor(batch["obs"])
+        kl = gaussian_kl(mean, log_std, mean_off, log_std_off).mean()
+    return loss + kl_weight * kl, weights, kl
+
+
+def kl_weight_schedule(step: int, args: Args) -> float:
+    """beta_t of the online KL term: beta_0 max(1 - t/T_KL, 0) (linear) or beta_0 (constant)."""
+    return args.beta0 if args.kl_schedule == "constant" else args.beta0 * max(1.0 - step / args.t_kl, 0.0)
+
+
+def update_step(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args, offline_actor: Actor | None = None,
+                kl_weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """One gradient step of V, the critics and the actor, then the target update; returns detached losses."""
+    obs = batch["obs"]
+    with torch.no_grad():
+        members = random_members(args.num_critics, 2, obs.device)
+        q_target = agent.target_critic(obs, batch["actions"], members).min(0).values  # [B]
+        next_v = agent.value(batch["next_obs"], obs[:, :0])[0]  # [B], V before this step's update
+    v_loss, advantage = value_loss(agent, obs, q_target, args)
+    agent.value_optimizer.zero_grad(set_to_none=True)
+    v_loss.backward()
+    agent.value_optimizer.step()
+    critic_loss = q_loss(agent, batch, next_v, args)
+    agent.critic_optimizer.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    agent.critic_optimizer.step()
+    kl_weight = torch.zeros((), device=obs.device) if kl_weight is None else kl_weight
+    policy_loss, weights, kl = actor_loss(agent, batch, advantage, args, offline_actor, kl_weight)
+    agent.actor_optimizer.zero_grad(set_to_none=True)
+    policy_loss.backward()
+    agent.actor_optimizer.step()
+
+    with torch.no_grad():
+        target_params, params = list(agent.target_critic.parameters()), list(agent.critic.parameters())
+        torch._foreach_lerp_(target_params, params, args.tau)
+    return {
+        "losses/value": v_loss.detach(), "losses/critic_td": critic_loss.detach(), "losses/actor": policy_loss.detach(),
+        "losses/q_data": q_target.mean(), "charts/awr_weight": weights.mean(), "anchor/kl": kl.detach(),
+        "anchor/beta": kl_weight.detach(),
+    }
+
+
+# ---- replay and evaluation ----
+class ReplayBuffer:
+    """Transitions as preallocated tensors on the device, one per column; batches are drawn with torch.randint."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.columns = {"obs": torch.zeros(capacity, obs_dim, device=device),
+                        "actions": torch.zeros(capacity, act_dim, device=device),
+                        "rewards": torch.zeros(capacity, device=device),
+                        "next_obs": torch.zeros(capacity, obs_dim, device=device),
+                        "terminals": torch.zeros(capacity, device=device)}
+        self.size = 0
+
+    @classmethod
+    def from_offline(cls, offline: data.OfflineData, device: torch.device, **extra: np.ndarray) -> "ReplayBuffer":
+        """The offline dataset as a buffer; extra: more per-transition columns of the same length."""
+        buffer = cls(len(offline), offline.observations.shape[1], offline.actions.shape[1], device)
+        arrays = {"obs": offline.observations, "actions": offline.actions, "rewards": offline.rewards,
+                  "next_obs": offline.next_observations, "terminals": offline.terminals, **extra}
+        for name, array in arrays.items():
+            buffer.columns[name].copy_(torch.as_tensor(array))
+        buffer.size = len(offline)
+        return buffer
+
+    def add(self, **transition) -> None:
+        for name, value in transition.items():
+            self.columns[name][self.size] = torch.as_tensor(value)
+        self.size += 1
+
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        idx = torch.randint(self.size, (batch_size,), device=self.columns["obs"].device)
+        return {name: column[idx] for name, column in self.columns.items()}
+
+    def state_dict(self) -> dict:
+        return {"size": self.size, **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.size = state["size"]
+        for name, column in self.columns.items():
+            column[: self.size] = state[name].to(column.device)
+
+
+def mixed_batch(online_buffer: ReplayBuffer, offline_buffer: ReplayBuffer, batch_size: int,
+                offline_ratio: float) -> dict[str, torch.Tensor]:
+    """An online batch; with offline_ratio > 0 that share of it comes from the offline data."""
+    num_offline = int(round(batch_size * offline_ratio))
+    if num_offline == 0:
+        return online_buffer.sample(batch_size)
+    online, offline = online_buffer.sample(batch_size - num_offline), offline_buffer.sample(num_offline)
+    return {k: torch.cat([online[k], offline[k]]) for k in online}
+
+
+EVAL_SEED = 1_000_000  # eval episode k resets with EVAL_SEED + k: every evaluation sees the same starts
+
+
+def evaluate(actor: Actor, env: data.TaskEnv, episodes: int, device: torch.device) -> tuple[float, float]:
+    """Mean success (the task's metric) and mean raw return of deterministic episodes."""
+    successes, returns = [], []
+    for k in range(episodes):
+        obs, done, step_successes, total = env.reset(seed=EVAL_SEED + k), False, [], 0.0
+        while not done:
+            action = actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0]
+            obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
+            step_successes.append(info["success"])
+            total += reward
+            done = terminated or truncated
+        successes.append(data.episode_success(env.task.name, step_successes))
+        returns.append(total)
+    return float(np.mean(successes)), float(np.mean(returns))
+
+
+def episode_seed(args: Args, episode: int) -> int:
+    """Online episode k resets with a seed of its own, so a resumed run meets the same episodes."""
+    return args.seed * 100_003 + episode
+
+
+# ---- checkpoints and logging ----
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
+    """What an offline checkpoint must share with the run that loads it."""
+    return {"env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "num_critics": args.num_critics,
+            "critic_hidden": list(args.critic_hidden), "actor_hidden": list(args.actor_hidden)}
+
+
+def agent_state(agent: Agent) -> dict:
+    state = {k: m.state_dict() for k, m in agent.modules().items()}
+    state["log_temperature"] = agent.log_temperature.detach().cpu()
+    state["log_cql_multiplier"] = agent.log_cql_multiplier.detach().cpu()
+    return state
+
+
+def load_agent_state(agent: Agent, state: dict) -> None:
+    for k, m in agent.modules().items():
+        m.load_state_dict(state[k])
+    with torch.no_grad():
+        agent.log_temperature.copy_(state["log_temperature"])
+        agent.log_cql_multiplier.copy_(state["log_cql_multiplier"])
+
+
+def load_offline_checkpoint(path: str, expected: dict) -> dict:
+    if not Path(path).exists():
+        raise SystemExit(f"--load-offline {path}: no such file")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    if "architecture" not in checkpoint:
+        raise SystemExit(f"--load-offline {path}: not an offline checkpoint of algos/ (no 'architecture' entry)")
+    mismatches = [f"{k}: checkpoint {checkpoint['architecture'].get(k)!r}, this run {v!r}"
+                  for k, v in expected.items() if checkpoint["architecture"].get(k) != v]
+    if mismatches:
+        raise SystemExit(f"--load-offline {path} does not fit this run:\n  " + "\n  ".join(mismatches)
+                         + "\n(pass the matching --env / --num-critics / --critic-hidden / --actor-hidden)")
+    return checkpoint
+
+
+def check_finite(losses: dict[str, torch.Tensor], phase: str, step: int, run_dir: Path) -> None:
+    """Stop at once on a non-finite loss: one host sync per update, the only one in the loop."""
+    values = torch.stack([v.float() for v in losses.values()])
+    if not bool(torch.isfinite(values).all()):
+        bad = [k for k, v in zip(losses, values.tolist()) if not math.isfinite(v)]
+        checkpoint = run_dir / "checkpoint.pt"
+        last = str(checkpoint) if checkpoint.exists() else "none yet"
+        raise NonFiniteLoss(f"non-finite {', '.join(bad)} at {phase} step {step}; stopped without training on. "
+                            f"Last good checkpoint: {last} (continue with --resume {run_dir})")
+
+
+class Logger:
+    """TensorBoard (and W&B with --track), evals.csv and a progress line with throughput and ETA."""
+
+    def __init__(self, args: Args, run_dir: Path, eval_rows: list[dict]):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(run_dir))
+        if not args.resume:
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
+        self.wandb = None
+        if args.track:
+            try:
+                import wandb
+            except ImportError:
+                raise SystemExit("--track needs Weights & Biases: pip install wandb") from None
+            self.wandb = wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args),
+                                    dir=str(run_dir), resume="allow", id=run_dir.name)
+        self.evals_path = run_dir / "evals.csv"
+        self.eval_rows = eval_rows
+        self._write_evals()
+        self.last_success = float("nan")
+        self.clock = time.time()
+        self.env_step_cost: float | None = None  # seconds per env step (evaluations included), measured
+        self.update_cost: float | None = None  # seconds per gradient step, measured
+
+    def _write_evals(self) -> None:
+        with open(self.evals_path, "w", newline="") as f:
+            writer = csv.DictWriter(f, ["phase", "step", "success_rate", "return", "wall_time"])
+            writer.writeheader()
+            writer.writerows(self.eval_rows)
+
+    def scalars(self, values: dict, step: int) -> None:
+        values = {k: float(v) for k, v in values.items()}
+        for k, v in values.items():
+            self.writer.add_scalar(k, v, step)
+        if self.wandb:
+            self.wandb.log(values, step=step)
+
+    def eval(self, phase: str, step: int, success: float, ret: float) -> None:
+        self.eval_rows.append({"phase": phase, "step": step, "success_rate": success, "return": ret,
+                               "wall_time": round(time.time(), 3)})
+        self._write_evals()
+        prefix = "offline" if phase == "offline" else "eval"
+        self.scalars({f"{prefix}/success_rate": success, f"{prefix}/return": ret}, step)
+        self.last_success = success
+        print(f"[{phase} {step}] eval success {success:.2f}  return {ret:.1f}", flush=True)
+
+    def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int,
+                 updates_left: int) -> float | None:
+        """updates / env_steps: counts since the previous progress line; updates_left: gradient steps the phase
+        has still to run. Returns the ETA in seconds (None until an update has been timed).
+
+        The ETA is (env steps left) x (cost of an env step) + updates_left x (cost of an update), each cost
+        measured: an interval of env steps only (the warm-up) times env steps, one of updates only (offline)
+        times updates, and a mixed one times updates net of its env steps. The warm-up's rate alone would say
+        nothing of the updates after it.
+        """
+        now = time.time()
+        elapsed = max(now - self.clock, 1e-9)
+        self.clock = now
+        if env_steps and not updates:
+            self.env_step_cost = elapsed / env_steps
+        elif updates:
+            self.update_cost = max(elapsed - env_steps * (self.env_step_cost or 0.0), 0.0) / updates
+        updates_per_s, env_steps_per_s = updates / elapsed, env_steps / elapsed
+        self.scalars({"charts/updates_per_s": updates_per_s, "charts/env_steps_per_s": env_steps_per_s}, step)
+        env_steps_left = total - step if phase == "online" else 0
+        eta = None
+        if not updates_left or self.update_cost is not None:
+            eta = env_steps_left * (self.env_step_cost or 0.0) + updates_left * (self.update_cost or 0.0)
+        eta_text = "? (no update timed yet)" if eta is None else f"{eta / 60:.1f} min"
+        print(f"[{phase} {step}/{total}] success {self.last_success:.2f}  {updates_per_s:.1f} updates/s  "
+              f"{env_steps_per_s:.1f} env steps/s  ETA {eta_text}", flush=True)
+        return eta
+
+    def close(self) -> None:
+        self.writer.close()
+        if self.wandb:
+            self.wandb.finish()
+
+
+# ---- main ----
+def main(args: Args) -> Path:
+    device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
+    # torch may count more threads than the cores this process can use
+    torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
+    run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}")
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    # task and data
+    try:
+        offline = data.load_dataset(args.env, args.dataset)
+    except data.DatasetError as e:
+        raise SystemExit(f"error: {e}") from None
+    maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
+    try:
+        env = data.make_env(args.env, offline.layout, train=True, **maze)
+        eval_env = data.make_env(args.env, offline.layout, train=False, **maze)
+    except ValueError as e:
+        raise SystemExit(f"error: --maze-start / --maze-goal: {e}") from None
+    obs_dim, act_dim = env.observation_dim, env.action_dim
+    offline_buffer = ReplayBuffer.from_offline(offline, device)
+    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "
+          f"device {device}, run dir {run_dir}", flush=True)
+
+    # agent
+    agent = make_iql_agent(args, obs_dim, act_dim, device)
+    update = torch.compile(update_step) if args.compile else update_step
+    online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
+    state = {"phase": "offline", "step": 0, "episode": 0, "eval_rows": []}
+    checkpoint_path = run_dir / "checkpoint.pt"
+    if args.resume and checkpoint_path.exists():
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        load_agent_state(agent, checkpoint["agent"])
+        online_buffer.load_state_dict(checkpoint["online_buffer"])
+        torch.set_rng_state(checkpoint["torch_rng"])
+        if device.type == "cuda":
+            torch.cuda.set_rng_state(checkpoint["cuda_rng"], device)
+        state = checkpoint["state"]
+        print(f"[{ALGO}] resumed from {checkpoint_path}: {state['phase']} step {state['step']}", flush=True)
+    else:
+        if args.resume:
+            print(f"[{ALGO}] {run_dir} holds no checkpoint yet: starting from the beginning", flush=True)
+        if args.load_offline:
+            checkpoint = load_offline_checkpoint(args.load_offline, architecture(args, obs_dim, act_dim))
+            load_agent_state(agent, checkpoint["agent"])
+            state.update(phase="online")
+            print(f"[{ALGO}] loaded offline agent from {args.load_offline}: skipping the offline phase", flush=True)
+    if state.get("finished"):
+        print(f"[{ALGO}] {run_dir} already finished: nothing to resume", flush=True)
+        return run_dir
+    # the run directory only now: a start that fails on bad input (task, data, checkpoint) leaves none behind
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not args.resume:
+        (run_dir / "config.json").write_text(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2))
+    logger = Logger(args, run_dir, state["eval_rows"])
+
+    def save_agent(path: Path) -> None:  # offline.pt / final.pt: the agent and what it must match to be loaded
+        save_atomic({"agent": agent_state(agent), "algo": ALGO, "architecture": architecture(args, obs_dim, act_dim),
+                     "args": dataclasses.asdict(args)}, path)
+
+    def save_checkpoint() -> None:
+        save_atomic({"agent": agent_state(agent), "online_buffer": online_buffer.state_dict(),
+                     "torch_rng": torch.get_rng_state(), "state": state,
+                     "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, checkpoint_path)
+
+    # offline phase: IQL on the dataset
+    if state["phase"] == "offline":
+        last_log = state["step"]
+        while state["step"] < args.offline_steps:
+            losses = update(agent, offline_buffer.sample(args.batch_size), args)
+            check_finite(losses, "offline", state["step"], run_dir)
+            state["step"] += 1
+            step = state["step"]
+            if step % args.log_every == 0 or step == args.offline_steps:
+                logger.scalars(losses, step)
+                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
+                last_log = step
+            if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
+                logger.eval("offline", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+            if step % args.checkpoint_every == 0 and step < args.offline_steps:
+                save_checkpoint()
+        save_agent(run_dir / "offline.pt")
+        state.update(phase="online", step=0, episode=0)
+        save_checkpoint()
+
+    # online phase: warm-up with the frozen pretrained policy, then UTD updates from the online buffer only
+    offline_actor = None  # pi_off of the KL term: a copy, as in anchor.py, so that building it draws nothing
+    if args.beta0 > 0:
+        offline_actor = copy.deepcopy(agent.actor).requires_grad_(False).eval()  # eval: no dropout in pi_off
+        offline_actor.load_state_dict(torch.load(args.load_offline or run_dir / "offline.pt", map_location=device,
+                                                 weights_only=False)["agent"]["actor"])
+    kl_weight = torch.zeros((), device=device)
+    obs = env.reset(seed=episode_seed(args, state["episode"]))
+    last_log, updates_since_log, evaluated_at = state["step"], 0, -1
+    while state["step"] < args.online_steps:
+        step = state["step"]
+        if step % args.eval_every == 0 and evaluated_at != step:
+            logger.eval("online", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+            evaluated_at = step
+        action = agent.actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        # time-limit ends are not terminal: they are bootstrapped
+        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
+        obs = next_obs
+        state["step"] = step = step + 1
+        if step > args.warmup_steps:
+            for _ in range(args.utd):
+                kl_weight.fill_(kl_weight_schedule(step, args))
+                losses = update(agent, mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio),
+                                args, offline_actor, kl_weight)
+                check_finite(losses, "online", step, run_dir)
+            updates_since_log += args.utd
+        if step % args.log_every == 0:
+            if updates_since_log:
+                logger.scalars(losses, step)
+            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
+                            args.utd * (args.online_steps - max(step, args.warmup_steps)))
+            last_log, updates_since_log = step, 0
+        if terminated or truncated:
+            state["episode"] += 1
+            if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
+                state["checkpointed"] = step
+                save_checkpoint()
+            obs = env.reset(seed=episode_seed(args, state["episode"]))
+    logger.eval("online", state["step"], *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+    save_agent(run_dir / "final.pt")
+    state["finished"] = True
+    save_checkpoint()
+    logger.close()
+    env.close()
+    eval_env.close()
+    return run_dir
+
+
+if __name__ == "__main__":
+    main(resolve_args())
