@@ -421,9 +421,7 @@ def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, 
     alpha_loss.backward()
     agent.temperature_optimizer.step()
 
-    with torch.no_grad():
-        target_params, params = list(agent.target_critic.parameters()), list(agent.critic.parameters())
-        torch._foreach_lerp_(target_params, params, args.tau)
+    soft_update(agent, args.tau)
     return {
         "losses/critic_td": critic_td.detach(), "losses/cql_gap": gap.detach().mean(), "losses/cql_penalty": penalty.detach(),
         "losses/actor": policy_loss.detach(), "losses/temperature": alpha_loss.detach(), "losses/q_data": q_data.detach().mean(),
