@@ -1,0 +1,367 @@
+"""Sweeps: algorithms x tasks x seeds x named flag variants, run through submitit on this machine or Slurm.
+
+  python algos/sweep.py algos/grids/pen_binary_cpu.toml --dry-run        # every command, in order
+  python algos/sweep.py algos/grids/pen_binary_cpu.toml --max-parallel 2 # here, 2 runs at a time
+  python algos/sweep.py algos/grids/thesis.toml --cluster slurm --partition gpu --gpus-per-run 1
+
+The offline phase runs once per (pretraining algorithm, task, seed, offline settings): CQL pretraining
+feeds cql, anchor and porl, Cal-QL's feeds calql and wsrl, IQL's feeds iql; sac has none. Every online
+run starts from that job's offline.pt with --load-offline (locally once the offline job has finished,
+on Slurm through an afterok dependency). Each run gets a directory named from its settings:
+
+  ROOT/TASK/offline-cql-<hash>/s0          the offline job (--online-steps 0)
+  ROOT/TASK/anchor-default-<hash>/s0       an online run; <hash> covers every flag and its offline job
+
+so launching the same grid again skips what finished (final.pt written) and continues what was
+interrupted (config.json there, no final.pt) with --resume; on Slurm a timeout or preemption requeues
+the job (submitit's checkpointing) and the requeued job resumes the same way. Each run's output goes
+to RUN_DIR.log beside its directory.
+
+Grid file (TOML):
+  root = "runs/sweeps/NAME"            tasks = [...]    seeds = [...]    algos = [...]
+  [flags]    every job (offline and online)        [offline]  offline jobs only
+  [online]   online runs only                      [algo.NAME]  that algorithm's jobs
+  [algo.NAME.variants.VARIANT]  extra flags of one named online variant (default: one called "default")
+Flags are written as in the command line without the dashes: `critic-hidden = [128, 128]`, `compile = true`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import tyro
+
+ALGOS_DIR = Path(__file__).resolve().parent
+REPO = ALGOS_DIR.parent
+sys.path.insert(0, str(ALGOS_DIR))
+
+# Which algorithm's offline phase each algorithm fine-tunes from (thesis §4: WSRL starts from Cal-QL,
+# PORL and ANCHOR from CQL); sac.py has no offline phase.
+PRETRAINED_BY = {"cql": "cql", "anchor": "cql", "porl": "cql", "calql": "calql", "wsrl": "calql", "iql": "iql",
+                 "sac": None}
+GRID_KEYS = {"root", "tasks", "seeds", "algos", "flags", "offline", "online", "algo"}
+
+
+@dataclass
+class SweepArgs:
+    grid: tyro.conf.Positional[Path]
+    """the grid file (TOML); algos/grids/ holds examples"""
+    cluster: Literal["local", "slurm"] = "local"
+    """local: submitit's local executor on this machine; slurm: one Slurm job per run"""
+    dry_run: bool = False
+    """print every job, in order, with its state, dependencies and command; run nothing"""
+    root: Optional[str] = None
+    """where the runs go; default the grid's `root`"""
+    max_parallel: int = 2
+    """local: runs at the same time"""
+    threads: int = 0
+    """CPU threads per run (OMP_NUM_THREADS and --threads); 0: the cores split between --max-parallel runs
+    (local) or --cpus-per-run (Slurm)"""
+    poll_s: float = 5.0
+    """local: seconds between looks at the running jobs"""
+    gpus_per_run: int = 0
+    """GPUs per run (local: runs see GPU 0..N-1, none with 0; Slurm: --gpus-per-node)"""
+    partition: Optional[str] = None
+    """Slurm partition"""
+    account: Optional[str] = None
+    """Slurm account"""
+    time_min: int = 720
+    """Slurm time limit per job in minutes (also the local timeout); a job that reaches it is requeued and resumes"""
+    mem_gb: int = 32
+    """Slurm memory per job"""
+    cpus_per_run: int = 4
+    """Slurm CPUs per job"""
+    python: str = sys.executable
+    """the Python that runs the algorithm files"""
+
+
+# ---- the grid ----
+@dataclass(eq=False)  # compared and hashed by identity: a job is one node of the dependency graph
+class Job:
+    """One algorithm-file invocation: an offline job or an online run."""
+
+    kind: str  # "offline" or "online"
+    algo: str
+    variant: str
+    task: str
+    seed: int
+    flags: list[str]
+    run_dir: Path
+    after: Optional["Job"] = None  # the offline job this run starts from
+    index: int = 0
+    dependents: list = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        what = f"offline {self.algo}" if self.kind == "offline" else f"{self.algo}/{self.variant}"
+        return f"{what} {self.task} s{self.seed}"
+
+    @property
+    def finished(self) -> bool:
+        return (self.run_dir / "final.pt").exists()
+
+    @property
+    def started(self) -> bool:
+        return (self.run_dir / "config.json").exists()
+
+    def argv(self, python: str, threads: int) -> list[str]:
+        script = str(ALGOS_DIR / f"{self.algo}.py")
+        if self.started:  # an interrupted run continues with the settings it started with
+            return [python, script, "--resume", str(self.run_dir), "--threads", str(threads)]
+        load = ["--load-offline", str(self.after.run_dir / "offline.pt")] if self.after else []
+        return [python, script, "--env", self.task, "--seed", str(self.seed), *self.flags, *load,
+                "--run-dir", str(self.run_dir), "--threads", str(threads)]
+
+
+class GridError(SystemExit):
+    pass
+
+
+def as_flags(table: dict, where: str) -> list[str]:
+    """TOML key/values as command-line flags: lists become several values, booleans --x / --no-x."""
+    out = []
+    for key, value in table.items():
+        if isinstance(value, dict):
+            raise GridError(f"{where}: {key!r} is a table; flags are key = value (a list for several values)")
+        if isinstance(value, bool):
+            out.append(f"--{key}" if value else f"--no-{key}")
+        elif isinstance(value, list):
+            out += [f"--{key}", *map(str, value)]
+        else:
+            out += [f"--{key}", str(value)]
+    return out
+
+
+def algo_fields(algo: str) -> set[str]:
+    """The flags of an algorithm file (its Args fields, as --kebab-case), read without running it."""
+    import ast
+
+    tree = ast.parse((ALGOS_DIR / f"{algo}.py").read_text())
+    args = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
+    return {n.target.id.replace("_", "-") for n in args.body if isinstance(n, ast.AnnAssign)}
+
+
+def check_flags(algo: str, flags: list[str], where: str) -> None:
+    known = algo_fields(algo)
+    for f in flags:
+        if f.startswith("--"):
+            name = f[2:]
+            if name not in known and not (name.startswith("no-") and name[3:] in known):
+                raise GridError(f"{where}: --{name} is not a flag of algos/{algo}.py "
+                                f"(`python algos/{algo}.py --help` lists them)")
+
+
+def short_hash(parts: list[str]) -> str:
+    return hashlib.sha1("\0".join(parts).encode()).hexdigest()[:8]
+
+
+def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
+    """Expand a grid file into jobs: offline jobs first, then online runs, each knowing what it waits for."""
+    import data
+
+    if not path.is_file():
+        raise GridError(f"grid {path}: no such file (algos/grids/ holds examples)")
+    try:
+        grid = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise GridError(f"grid {path}: not valid TOML: {e}") from None
+    unknown = set(grid) - GRID_KEYS
+    if unknown:
+        raise GridError(f"grid {path}: unknown key(s) {sorted(unknown)}; a grid has {sorted(GRID_KEYS)}")
+    for key in ("tasks", "seeds", "algos"):
+        if not isinstance(grid.get(key), list) or not grid[key]:
+            raise GridError(f"grid {path}: `{key}` must be a non-empty list")
+    for task in grid["tasks"]:
+        if task not in data.TASKS:
+            raise GridError(f"grid {path}: unknown task {task!r}; valid tasks: {', '.join(data.TASKS)}")
+    for algo in list(grid["algos"]) + list(grid.get("algo", {})):
+        if algo not in PRETRAINED_BY:
+            raise GridError(f"grid {path}: unknown algorithm {algo!r}; valid: {', '.join(PRETRAINED_BY)}")
+    root_dir = Path(root or grid.get("root") or f"runs/sweeps/{path.stem}")
+    common = as_flags(grid.get("flags", {}), f"{path} [flags]")
+    offline_flags = as_flags(grid.get("offline", {}), f"{path} [offline]")
+    online_flags = as_flags(grid.get("online", {}), f"{path} [online]")
+
+    def own(algo: str) -> tuple[list[str], dict]:
+        table = dict(grid.get("algo", {}).get(algo, {}))
+        variants = table.pop("variants", {"default": {}})
+        return as_flags(table, f"{path} [algo.{algo}]"), variants
+
+    jobs, offline_jobs = [], {}
+    for task in grid["tasks"]:
+        for seed in grid["seeds"]:
+            for algo in grid["algos"]:
+                pre = PRETRAINED_BY[algo]
+                if pre and (pre, task, seed) not in offline_jobs:
+                    flags = common + own(pre)[0] + offline_flags + ["--online-steps", "0"]
+                    check_flags(pre, flags, f"{path}: the offline job of {pre}")
+                    run_dir = root_dir / task / f"offline-{pre}-{short_hash([pre, *flags])}" / f"s{seed}"
+                    offline_jobs[(pre, task, seed)] = Job("offline", pre, "offline", task, seed, flags, run_dir)
+    for task in grid["tasks"]:
+        for seed in grid["seeds"]:
+            for algo in grid["algos"]:
+                flags, variants = own(algo)
+                after = offline_jobs.get((PRETRAINED_BY[algo], task, seed))
+                for variant, extra in variants.items():
+                    run_flags = common + online_flags + flags + as_flags(extra, f"{path} [algo.{algo}.variants.{variant}]")
+                    check_flags(algo, run_flags, f"{path}: {algo}/{variant}")
+                    key = [algo, variant, *run_flags, str(after.run_dir.parent.name if after else "")]
+                    run_dir = root_dir / task / f"{algo}-{variant}-{short_hash(key)}" / f"s{seed}"
+                    jobs.append(Job("online", algo, variant, task, seed, run_flags, run_dir, after=after))
+    ordered = list(offline_jobs.values()) + jobs
+    for k, job in enumerate(ordered, 1):
+        job.index = k
+        if job.after:
+            job.after.dependents.append(job)
+    return ordered
+
+
+# ---- running one job ----
+try:
+    import submitit
+    from submitit.helpers import Checkpointable
+except ImportError:  # --dry-run works without it
+    submitit, Checkpointable = None, object
+
+
+class RunJob(Checkpointable):
+    """What a submitit job executes: the algorithm file in a subprocess, its output appended to RUN_DIR.log.
+    Requeued after a timeout or preemption, it is called again and then resumes from the run's checkpoint."""
+
+    def __init__(self, job: Job, python: str, threads: int):
+        self.job, self.python, self.threads = job, python, threads
+
+    def __call__(self) -> str:
+        argv = self.job.argv(self.python, self.threads)
+        env = {**os.environ, "OMP_NUM_THREADS": str(self.threads)}
+        log = self.job.run_dir.parent / f"{self.job.run_dir.name}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a") as f:
+            f.write(f"$ {shlex.join(argv)}\n")
+            f.flush()
+            rc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=REPO).returncode
+        if rc != 0:
+            raise RuntimeError(f"{self.job.name} exited with status {rc}; its output: {log}")
+        return str(self.job.run_dir)
+
+
+def describe(job: Job, python: str, threads: int) -> str:
+    state = "done (skipped)" if job.finished else "interrupted: resumes" if job.started else "new"
+    wait = f", after [{job.after.index}]" if job.after and not job.after.finished else ""
+    return f"[{job.index}] {job.name}: {state}{wait}\n    {shlex.join(job.argv(python, threads))}"
+
+
+def threads_per_run(a: SweepArgs) -> int:
+    if a.threads:
+        return a.threads
+    if a.cluster == "slurm":
+        return a.cpus_per_run
+    return max(1, (os.cpu_count() or 1) // max(1, a.max_parallel))
+
+
+def run_local(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
+    """At most --max-parallel jobs at once; an online run starts once its offline job has finished."""
+    executor = submitit.LocalExecutor(folder=folder)
+    gpus = dict(gpus_per_node=a.gpus_per_run, visible_gpus=tuple(range(a.gpus_per_run))) if a.gpus_per_run else {}
+    executor.update_parameters(timeout_min=a.time_min, **gpus)
+    todo = [j for j in jobs if not j.finished]
+    done, failed, running = [], [], {}
+    start, total = time.time(), len(todo)
+    print(f"[sweep] {len(jobs) - total} of {len(jobs)} jobs already finished; {total} to run, "
+          f"{a.max_parallel} at a time, {threads} thread(s) each", flush=True)
+    try:
+        while todo or running:
+            for job, handle in list(running.items()):
+                if not handle.done():
+                    continue
+                del running[job]
+                try:
+                    handle.result()
+                    done.append(job)
+                    print(f"[sweep {time.time() - start:7.0f}s] finished {job.name}", flush=True)
+                except Exception as e:  # noqa: BLE001 (the job's own error, reported and the sweep goes on)
+                    failed.append(job)
+                    print(f"[sweep] FAILED {job.name}: {str(e).strip().splitlines()[-1]}", flush=True)
+            for job in list(todo):
+                if job.after in failed:
+                    todo.remove(job)
+                    failed.append(job)
+                    print(f"[sweep] skipping {job.name}: its offline job failed", flush=True)
+                elif len(running) < a.max_parallel and (job.after is None or job.after.finished):
+                    todo.remove(job)
+                    running[job] = executor.submit(RunJob(job, a.python, threads))
+                    print(f"[sweep {time.time() - start:7.0f}s] started {job.name} ({total - len(todo)}/{total}) "
+                          f"-> {job.run_dir}", flush=True)
+            if todo or running:
+                time.sleep(a.poll_s)
+    except KeyboardInterrupt:
+        for handle in running.values():
+            handle.cancel()
+        print("[sweep] interrupted: the same command continues (finished runs are skipped, the others resume)")
+        return 130
+    print(f"[sweep] {len(done)} finished, {len(failed)} failed, in {(time.time() - start) / 60:.1f} min", flush=True)
+    return 1 if failed else 0
+
+
+def run_slurm(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
+    """Every job submitted at once; online runs carry afterok dependencies on their offline job."""
+    executor = submitit.SlurmExecutor(folder=folder, max_num_timeout=20)
+    base = dict(time=a.time_min, cpus_per_task=a.cpus_per_run, mem=f"{a.mem_gb}G", ntasks_per_node=1)
+    base.update({k: v for k, v in dict(partition=a.partition, account=a.account).items() if v})
+    if a.gpus_per_run:
+        base["gpus_per_node"] = a.gpus_per_run
+    ids = {}
+    for job in jobs:
+        if job.finished:
+            continue
+        dependency = f"afterok:{ids[job.after.index]}" if job.after and job.after.index in ids else None
+        executor.update_parameters(**base, job_name=f"{job.algo}-{job.task}-s{job.seed}", dependency=dependency)
+        ids[job.index] = executor.submit(RunJob(job, a.python, threads)).job_id
+        print(f"[sweep] submitted {job.name} as Slurm job {ids[job.index]}"
+              + (f" ({dependency})" if dependency else ""), flush=True)
+    print(f"[sweep] {len(ids)} jobs submitted; logs beside each run directory and in {folder}")
+    return 0
+
+
+def main(a: SweepArgs) -> int:
+    jobs = load_grid(a.grid, a.root)
+    threads = threads_per_run(a)
+    if a.dry_run:
+        for job in jobs:
+            print(describe(job, a.python, threads))
+        print(f"{len(jobs)} jobs, {sum(j.finished for j in jobs)} finished")
+        return 0
+    if submitit is None:
+        raise SystemExit("algos/sweep.py needs submitit: pip install -r requirements.txt")
+    folder = jobs[0].run_dir.parents[2] / ".submitit"
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / "sweep.pid"
+    if a.cluster == "local" and lock.exists():
+        pid = int(lock.read_text() or 0)
+        try:
+            os.kill(pid, 0)
+            raise SystemExit(f"another sweep (pid {pid}) is running on {folder.parent}; wait for it or stop it")
+        except ProcessLookupError:
+            pass
+    lock.write_text(str(os.getpid()))
+    (folder / "jobs.json").write_text(json.dumps([dict(index=j.index, name=j.name, run_dir=str(j.run_dir),
+                                                       after=j.after.index if j.after else None,
+                                                       argv=j.argv(a.python, threads)) for j in jobs], indent=1))
+    try:
+        return (run_local if a.cluster == "local" else run_slurm)(jobs, a, threads, folder)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(SweepArgs, description=__doc__)))
