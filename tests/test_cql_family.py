@@ -138,13 +138,14 @@ def test_a_refused_start_leaves_no_run_directory(pointmaze_data, tmp_path, algo,
         assert str(err.value), name
         assert not (tmp_path / name).exists(), f"{name}: {err.value}"
     sys.path.insert(0, str(ROOT / "plots"))
-    import summarize
+    import metrics
 
     (tmp_path / "started-and-stopped").mkdir()
     (tmp_path / "started-and-stopped" / "config.json").write_text('{"algo": "cql", "env": "pointmaze-umaze"}')
-    monkeypatch.setattr(sys, "argv", ["summarize.py", str(tmp_path / "started-and-stopped"), str(tmp_path / "empty")])
     (tmp_path / "empty").mkdir()
-    summarize.main()  # skips both with a reason instead of failing
+    runs, skipped = metrics.load_runs([tmp_path / "started-and-stopped", tmp_path / "empty"])
+    assert runs == [] and len(skipped) == 2  # the tables skip both with a reason instead of failing
+    assert "no evals.csv" in skipped[0] and "no config.json" in skipped[1]
 
 
 @pytest.mark.parametrize("algo", ALGO_FILES)

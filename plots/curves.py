@@ -1,0 +1,143 @@
+"""Success curves from run directories, as the thesis's Fig. 5.1: one panel per task (and an aggregate).
+
+  python plots/curves.py runs/sweeps/pen-binary-cpu/*/*-*/s* -o curves.png
+  python plots/curves.py runs/sweeps/thesis/*/*-*/s* -o curves.png --offline   # also the offline phase
+
+Per algorithm (and variant: the label names the settings that differ, as in tables.py): the mean success
+over seeds at each online evaluation step with a shaded 95 % percentile-bootstrap interval. With several
+tasks a last panel averages the tasks at each fraction of the online phase (tasks need not share a
+schedule: each is interpolated onto 50 points), for the columns that have runs on every task. --offline adds a row with the offline-phase evaluations
+of the offline jobs that the runs loaded (their --load-offline directories).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import metrics  # noqa: E402
+
+
+def mean_and_ci(curves: np.ndarray, reps: int = 2_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """curves [seeds, points] -> mean, and 2.5 / 97.5 percentiles of the bootstrap mean over seeds."""
+    mean = curves.mean(0)
+    if len(curves) < 2:
+        return mean, mean, mean
+    rng = np.random.default_rng(seed)
+    boot = curves[rng.integers(0, len(curves), size=(reps, len(curves)))].mean(1)  # [reps, points]
+    return mean, np.percentile(boot, 2.5, axis=0), np.percentile(boot, 97.5, axis=0)
+
+
+def seeds_text(n: int) -> str:
+    return f"{n} seed" + "s" * (n != 1)
+
+
+def on_common_steps(members: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """[(steps, success)] of several seeds -> (steps all of them evaluated, [seeds, points])."""
+    common = sorted(set.intersection(*(set(s.tolist()) for s, _ in members)))
+    return np.array(common), np.stack([v[np.isin(s, common)] for s, v in members])
+
+
+def online_curves(runs: list[metrics.Run]) -> dict:
+    """(task, label) -> (steps, [seeds, points], the length of the online phase)."""
+    labels = metrics.label_runs(runs)
+    groups, length = defaultdict(list), {}
+    for r in runs:
+        groups[(r.task, labels[r.dir])].append((r.steps, r.success))
+        length[(r.task, labels[r.dir])] = r.online_steps
+    return {key: (*on_common_steps(members), length[key]) for key, members in groups.items()}
+
+
+def offline_curves(runs: list[metrics.Run]) -> dict:
+    """(task, "ALGO pretraining") -> (steps, [seeds, points]) from the offline jobs the runs loaded, each once."""
+    groups = defaultdict(list)
+    for job in sorted({Path(r.config["load_offline"]).parent for r in runs if r.config.get("load_offline")}):
+        try:
+            task, algo, steps, success = metrics.read_offline(job)
+        except metrics.RunError:
+            continue
+        groups[(task, f"{algo} pretraining")].append((steps, success))
+    return {key: on_common_steps(members) for key, members in groups.items()}
+
+
+def plot(runs: list[metrics.Run], path: Path, offline: bool = False) -> dict[str, list[str]]:
+    """Draw the figure; returns each panel's title and line labels (the tests read them)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    online = online_curves(runs)
+    tasks = sorted({t for t, _ in online})
+    labels = sorted({lab for _, lab in online})
+    colors = {lab: plt.cm.tab10(k % 10) for k, lab in enumerate(labels)}
+    panels = tasks + (["all tasks (mean)"] if len(tasks) > 1 else [])
+    rows = 2 if offline else 1
+    fig, axes = plt.subplots(rows, len(panels), figsize=(4.2 * len(panels) + 1.5, 3.4 * rows), squeeze=False)
+    titles = {}
+    grid = np.linspace(0, 1, 50)
+    for col, panel in enumerate(panels):
+        ax = axes[0][col]
+        for lab in labels:
+            if panel in tasks:
+                if (panel, lab) not in online:
+                    continue
+                x, curves, _ = online[(panel, lab)]
+            else:  # the aggregate: each task's curves on a common fraction-of-phase grid, then averaged
+                per_task = [np.stack([np.interp(grid, s / n, c, right=np.nan) for c in cs])
+                            for (t, lb), (s, cs, n) in online.items() if lb == lab and len(s) > 1]
+                if len(per_task) < len(tasks):  # a column without every task has no aggregate
+                    continue
+                seeds = min(len(c) for c in per_task)
+                x, curves = grid, np.mean([c[:seeds] for c in per_task], axis=0)
+            mean, low, high = mean_and_ci(curves)
+            ax.plot(x, mean, color=colors[lab], label=f"{lab} ({seeds_text(len(curves))})")
+            ax.fill_between(x, low, high, color=colors[lab], alpha=0.2, linewidth=0)
+        ax.set(title=panel, xlabel="online env step" if panel in tasks else "fraction of the online phase",
+               ylabel="success rate", ylim=(-0.05, 1.05))
+        titles[panel] = [line.get_label() for line in ax.lines]
+    if offline:
+        off = offline_curves(runs)
+        for col, panel in enumerate(panels):
+            ax = axes[1][col]
+            for k, ((task, lab), (x, curves)) in enumerate(sorted(off.items())):
+                if task == panel:
+                    mean, low, high = mean_and_ci(curves)
+                    ax.plot(x, mean, color=plt.cm.Dark2(k % 8), label=f"{lab} ({seeds_text(len(curves))})")
+                    ax.fill_between(x, low, high, color=plt.cm.Dark2(k % 8), alpha=0.2, linewidth=0)
+            if ax.lines:
+                ax.legend(fontsize=7)
+            ax.set(title=f"{panel}: offline phase", xlabel="offline gradient step", ylabel="success rate",
+                   ylim=(-0.05, 1.05))
+            titles[f"{panel}: offline phase"] = [line.get_label() for line in ax.lines]
+    handles, names = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return titles
+
+
+def main(argv: list[str] | None = None) -> dict[str, list[str]]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.json and evals.csv)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="image file to write (.png, .pdf, .svg)")
+    p.add_argument("--offline", action="store_true", help="add the offline-phase curves of the loaded offline jobs")
+    a = p.parse_args(argv)
+    runs, skipped = metrics.load_runs(a.runs)
+    for line in skipped:
+        print(line, file=sys.stderr)
+    if not runs:
+        raise SystemExit("no run directory with online evaluations among the arguments")
+    titles = plot(runs, a.out, offline=a.offline)
+    print(f"wrote {a.out}: panels {', '.join(titles)}")
+    return titles
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,217 @@
+"""The thesis's metrics from run directories (evals.csv, config.json), shared by tables.py and curves.py.
+
+Per run, from its online evaluations S(t) (thesis §2.2, Appendix F), with the windows of a 400K-step
+online phase scaled to the run's `online_steps` (a 8K run: 100K -> 2K, 350K -> 7K):
+  offline     S(0), the pretrained policy at online step 0 (Table F.3)
+  cf_early    catastrophic failure S(0) - min S(t) over 0 <= t <= 100K (Table F.5)
+  cf_all      the same over the whole online phase (Table F.4)
+  asymptotic  mean S(t) over 350K <= t <= 400K
+  final       S at 400K (Table F.1); final_350: S at 350K (Table F.2)
+  hours       online wall time, first to last online evaluation (Table C.2)
+Across seeds: mean, standard error and a 95 % percentile-bootstrap interval. Across tasks: the mean and
+the interquartile mean (IQM) of all runs' scores with stratified-bootstrap 95 % intervals (runs resampled
+within each task), the estimators of rliable (Agarwal et al., NeurIPS 2021).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+THESIS_ONLINE_STEPS = 400_000
+EARLY_WINDOW = 100_000 / THESIS_ONLINE_STEPS  # the catastrophic-failure window, as a fraction
+LATE_START = 350_000 / THESIS_ONLINE_STEPS  # start of the asymptotic window and the F.2 step
+
+# Run settings that never tell two variants apart.
+NOT_A_SETTING = {"seed", "run_dir", "resume", "load_offline", "threads", "device", "track", "wandb_project", "env",
+                 "dataset", "compile"}
+METRICS = ("offline", "cf_early", "cf_all", "asymptotic", "final", "final_350", "hours")
+
+
+class RunError(ValueError):
+    """A directory that gives no numbers, with the reason."""
+
+
+@dataclass
+class Run:
+    dir: Path
+    config: dict
+    steps: np.ndarray  # online evaluation steps
+    success: np.ndarray  # success rate at each of them
+    wall: np.ndarray  # wall-clock time of each
+    offline_steps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    offline_success: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def algo(self) -> str:
+        return self.config.get("algo", "?")
+
+    @property
+    def task(self) -> str:
+        return self.config["env"]
+
+    @property
+    def online_steps(self) -> int:
+        return int(self.config["online_steps"])
+
+    @property
+    def finished(self) -> bool:
+        return len(self.steps) > 0 and self.steps[-1] >= self.online_steps
+
+
+def read_run(run_dir: Path) -> Run:
+    """A run's evaluations; RunError says why a directory has none (not a run, not online yet, bad file)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError("not a directory")
+    if not (run_dir / "config.json").is_file():
+        raise RunError("no config.json, so not a run directory of algos/")
+    try:
+        config = json.loads((run_dir / "config.json").read_text())
+    except json.JSONDecodeError as e:
+        raise RunError(f"config.json is not valid JSON ({e})") from None
+    if not (run_dir / "evals.csv").is_file():
+        raise RunError("no evals.csv (the run stopped before its first evaluation)")
+    with open(run_dir / "evals.csv") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        online = [(int(r["step"]), float(r["success_rate"]), float(r["wall_time"])) for r in rows if r["phase"] == "online"]
+        offline = [(int(r["step"]), float(r["success_rate"])) for r in rows if r["phase"] == "offline"]
+    except (KeyError, TypeError, ValueError) as e:
+        raise RunError(f"evals.csv is malformed ({e!r}); expected columns phase,step,success_rate,return,wall_time") from None
+    if not online or online[0][0] != 0:
+        raise RunError("no online evaluation at step 0 yet (still in its offline phase?)")
+    if config.get("online_steps", 0) == 0:
+        raise RunError("an offline-only run (--online-steps 0): it has no online phase to measure")
+    steps, success, wall = (np.array(c) for c in zip(*online))
+    run = Run(run_dir, config, steps, success, wall)
+    if offline:
+        run.offline_steps, run.offline_success = (np.array(c) for c in zip(*offline))
+    return run
+
+
+def read_offline(job_dir: Path) -> tuple[str, str, np.ndarray, np.ndarray]:
+    """An offline job's (task, algorithm, offline steps, success) from its offline-phase evaluations."""
+    job_dir = Path(job_dir)
+    try:
+        config = json.loads((job_dir / "config.json").read_text())
+        with open(job_dir / "evals.csv") as f:
+            rows = [(int(r["step"]), float(r["success_rate"])) for r in csv.DictReader(f) if r["phase"] == "offline"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise RunError(f"{job_dir}: no readable offline evaluations ({e})") from None
+    if not rows:
+        raise RunError(f"{job_dir}: no offline-phase evaluations (--offline-eval-every 0?)")
+    steps, success = (np.array(c) for c in zip(*rows))
+    return config["env"], config.get("algo", "?"), steps, success
+
+
+def run_metrics(run: Run) -> dict[str, float]:
+    """The per-run metrics of the module docstring; NaN where the run has not reached the window."""
+    steps, success, n = run.steps, run.success, run.online_steps
+    s0 = success[0]
+    early = success[steps <= EARLY_WINDOW * n]
+    late = success[(steps >= LATE_START * n) & (steps <= n)]
+    reached_late = steps[-1] >= n
+
+    def at(step: float) -> float:  # the evaluation at that step (the latest at or before it, within the run)
+        if steps[-1] < step:
+            return math.nan
+        return float(success[steps <= step][-1])
+
+    reached_early = steps[-1] >= EARLY_WINDOW * n
+    return {"offline": float(s0), "cf_early": float(s0 - early.min()) if reached_early else math.nan,
+            "cf_all": float(s0 - success.min()) if reached_late else math.nan,
+            "asymptotic": float(late.mean()) if reached_late and len(late) else math.nan,
+            "final": at(n), "final_350": at(LATE_START * n),
+            "hours": float(run.wall[-1] - run.wall[0]) / 3600 if reached_late else math.nan}
+
+
+def settings(run: Run) -> dict:
+    """What makes a variant: the run's config less seed/paths/device, plus its offline job's settings."""
+    out = {k: v for k, v in run.config.items() if k not in NOT_A_SETTING}
+    offline_config = Path(run.config.get("load_offline") or "").parent / "config.json"
+    if run.config.get("load_offline") and offline_config.is_file():
+        for k, v in json.loads(offline_config.read_text()).items():
+            if k not in NOT_A_SETTING and k not in ("online_steps", "eval_every", "eval_episodes"):
+                out[f"offline.{k}"] = v
+    return out
+
+
+def label_runs(runs: list[Run]) -> dict[Path, str]:
+    """Column label per run: the algorithm, plus the settings that differ between its runs of one task.
+
+    Per-task presets (e.g. kitchen's and pen's learning rates) differ between tasks and do not split a
+    column; two runs of one task with different flags always do."""
+    labels = {}
+    for algo in sorted({r.algo for r in runs}):
+        mine = [r for r in runs if r.algo == algo]
+        varying = set()
+        for task in {r.task for r in mine}:
+            configs = [settings(r) for r in mine if r.task == task]
+            keys = set().union(*configs)
+            varying |= {k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in configs}) > 1}
+        for r in mine:
+            s = settings(r)
+            labels[r.dir] = algo + "".join(f" {k}={s.get(k)}" for k in sorted(varying))
+    return labels
+
+
+def bootstrap_ci(values: np.ndarray, stat=np.mean, reps: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """95 % percentile-bootstrap interval of stat over the values (seeds)."""
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return (float(values[0]), float(values[0])) if len(values) else (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    samples = values[rng.integers(0, len(values), size=(reps, len(values)))]
+    estimates = np.apply_along_axis(stat, 1, samples) if stat is not np.mean else samples.mean(1)
+    return float(np.percentile(estimates, 2.5)), float(np.percentile(estimates, 97.5))
+
+
+def seed_summary(values: list[float]) -> dict:
+    """Mean, standard error (0 for one seed) and bootstrap interval over the seeds that have the value."""
+    v = np.array([x for x in values if not math.isnan(x)], dtype=float)
+    if len(v) == 0:
+        return {"n": 0, "mean": math.nan, "se": math.nan, "ci_low": math.nan, "ci_high": math.nan}
+    se = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0
+    low, high = bootstrap_ci(v)
+    return {"n": len(v), "mean": float(v.mean()), "se": se, "ci_low": low, "ci_high": high}
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50 % (floor(n/4) cut from each end, as scipy's trim_mean)."""
+    s = np.sort(np.asarray(scores, dtype=float).ravel())
+    cut = int(0.25 * len(s))
+    return float(s[cut:len(s) - cut].mean())
+
+
+def aggregate(per_task: dict[str, list[float]], reps: int = 2_000, seed: int = 0) -> dict:
+    """Across tasks: mean and IQM of all runs' scores, with stratified-bootstrap 95 % intervals."""
+    per_task = {t: np.array([x for x in v if not math.isnan(x)], dtype=float) for t, v in per_task.items()}
+    per_task = {t: v for t, v in per_task.items() if len(v)}
+    if not per_task:
+        return {"mean": math.nan, "iqm": math.nan, "mean_ci": (math.nan, math.nan), "iqm_ci": (math.nan, math.nan)}
+    rng = np.random.default_rng(seed)
+    means, iqms = [], []
+    for _ in range(reps):
+        sample = np.concatenate([v[rng.integers(0, len(v), len(v))] for v in per_task.values()])
+        means.append(sample.mean())
+        iqms.append(iqm(sample))
+    everything = np.concatenate(list(per_task.values()))
+    ci = lambda x: (float(np.percentile(x, 2.5)), float(np.percentile(x, 97.5)))  # noqa: E731
+    return {"mean": float(everything.mean()), "iqm": iqm(everything), "mean_ci": ci(means), "iqm_ci": ci(iqms)}
+
+
+def load_runs(run_dirs: list[Path]) -> tuple[list[Run], list[str]]:
+    """The runs that give numbers, and a line per directory skipped with its reason."""
+    runs, skipped = [], []
+    for d in run_dirs:
+        try:
+            runs.append(read_run(d))
+        except RunError as e:
+            skipped.append(f"skipping {d}: {e}")
+    return runs, skipped

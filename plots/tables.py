@@ -1,0 +1,144 @@
+"""The thesis's result tables from run directories: tasks as rows, algorithms (and variants) as columns.
+
+  python plots/tables.py runs/sweeps/pen-binary-cpu/*/*-*/s*              # Markdown on stdout
+  python plots/tables.py runs/sweeps/thesis/*/*-*/s* -o results/          # also results/tables.{md,csv}
+
+Tables (metrics.py defines each, windows scaled to the runs' online phase):
+  F.1 final success (400K)     F.2 final success (350K)     F.3 success at the end of the offline phase
+  F.4 catastrophic failure (0-400K)    F.5 catastrophic failure (0-100K)    asymptotic success (350K-400K)
+  C.2 online training hours per run
+Cells are mean ± standard error over seeds, the best of a row in bold (highest success, lowest failure
+or hours; ties all bold). Runs whose settings differ (other than seed and paths) are separate columns
+named by the differing settings. A cell over fewer seeds than the row's most is marked (n=k); a column
+with unfinished runs is marked † and the runs are listed under the table. With several tasks the last
+rows aggregate over them: mean and IQM with stratified-bootstrap 95 % intervals (rliable's estimators).
+The CSV holds every cell with its bootstrap interval (the aggregate rows also for one task).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import metrics  # noqa: E402
+
+# (key, metric, title, lower is better)
+TABLES = [("F.1", "final", "final success (400K)", False),
+          ("F.2", "final_350", "final success (350K)", False),
+          ("F.3", "offline", "success at the end of the offline phase (online step 0)", False),
+          ("F.4", "cf_all", "catastrophic failure (0-400K)", True),
+          ("F.5", "cf_early", "catastrophic failure (0-100K)", True),
+          ("asymptotic", "asymptotic", "asymptotic success (350K-400K)", False),
+          ("C.2", "hours", "online training hours per run", True)]
+
+
+def build(runs: list[metrics.Run]) -> dict:
+    """Every cell: (table key, task, column) -> seed summary; plus the columns, tasks and unfinished runs."""
+    labels = metrics.label_runs(runs)
+    columns = sorted(set(labels.values()))
+    tasks = sorted({r.task for r in runs})
+    values = defaultdict(list)  # (metric, task, column) -> per-seed values
+    seeds = defaultdict(set)
+    unfinished = defaultdict(list)
+    for r in runs:
+        m = metrics.run_metrics(r)
+        col = labels[r.dir]
+        seeds[(r.task, col)].add(r.config["seed"])
+        if not r.finished:
+            unfinished[col].append(f"{r.dir} (at online step {r.steps[-1]} of {r.online_steps})")
+        for k in metrics.METRICS:
+            values[(k, r.task, col)].append(m[k])
+    cells = {(key, task, col): metrics.seed_summary(values[(metric, task, col)])
+             for key, metric, _, _ in TABLES for task in tasks for col in columns if seeds[(task, col)]}
+    aggregates = {(key, col): metrics.aggregate({t: values[(metric, t, col)] for t in tasks})
+                  for key, metric, _, _ in TABLES for col in columns}
+    return {"cells": cells, "aggregates": aggregates, "columns": columns, "tasks": tasks,
+            "unfinished": unfinished}
+
+
+def fmt(x: float, key: str) -> str:
+    return "–" if math.isnan(x) else f"{x:.2f}"
+
+
+def best_columns(table: dict, key: str, task: str, lower: bool) -> set[str]:
+    """The columns with the best mean of a row (rounded as printed, so that printed ties are all bold)."""
+    means = {c: round(table["cells"][(key, task, c)]["mean"], 2) for c in table["columns"]
+             if (key, task, c) in table["cells"] and not math.isnan(table["cells"][(key, task, c)]["mean"])}
+    if len(means) < 2:
+        return set()
+    target = min(means.values()) if lower else max(means.values())
+    return {c for c, v in means.items() if v == target}
+
+
+def markdown(table: dict) -> str:
+    cols, out = table["columns"], []
+    header = "| task | " + " | ".join(c + (" †" if table["unfinished"].get(c) else "") for c in cols) + " |"
+    for key, metric, title, lower in TABLES:
+        out += [f"**Table {key}: {title}** (mean ± SE over seeds)", "", header, "|---" * (len(cols) + 1) + "|"]
+        for task in table["tasks"]:
+            best = best_columns(table, key, task, lower)
+            most = max(table["cells"][(key, task, c)]["n"] for c in cols if (key, task, c) in table["cells"])
+            row = []
+            for c in cols:
+                cell = table["cells"].get((key, task, c))
+                if cell is None or cell["n"] == 0:
+                    row.append("–")
+                    continue
+                text = f"{fmt(cell['mean'], key)} ± {fmt(cell['se'], key)}"
+                text = f"**{text}**" if c in best else text
+                row.append(text + (f" (n={cell['n']})" if cell["n"] < most else ""))
+            out.append(f"| {task} | " + " | ".join(row) + " |")
+        for name, point, interval in (("mean", "mean", "mean_ci"), ("IQM", "iqm", "iqm_ci")) * (len(table["tasks"]) > 1):
+            row = []
+            for c in cols:
+                a = table["aggregates"][(key, c)]
+                row.append("–" if math.isnan(a[point]) else
+                           f"{a[point]:.2f} [{a[interval][0]:.2f}, {a[interval][1]:.2f}]")
+            out.append(f"| all tasks: {name} [95% CI] | " + " | ".join(row) + " |")
+        out.append("")
+    for c, runs in sorted(table["unfinished"].items()):
+        out.append(f"† {c}: unfinished, counted only in the windows they reached: " + "; ".join(runs))
+    return "\n".join(out).rstrip() + "\n"
+
+
+def write_csv(table: dict, path: Path) -> None:
+    r = lambda x: "" if x == "" else round(x, 6)  # noqa: E731  (float noise out of the file)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["table", "task", "column", "n_seeds", "mean", "se", "ci_low", "ci_high", "unfinished_runs"])
+        for (key, task, col), c in table["cells"].items():
+            w.writerow([key, task, col, c["n"], r(c["mean"]), r(c["se"]), r(c["ci_low"]), r(c["ci_high"]),
+                        len(table["unfinished"].get(col, []))])
+        for (key, col), a in table["aggregates"].items():
+            for name, point, interval in (("mean", "mean", "mean_ci"), ("IQM", "iqm", "iqm_ci")):
+                w.writerow([key, f"all tasks ({name})", col, "", r(a[point]), "", *map(r, a[interval]), ""])
+
+
+def main(argv: list[str] | None = None) -> str:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.json and evals.csv)")
+    p.add_argument("-o", "--out", type=Path, default=None, help="also write OUT/tables.md and OUT/tables.csv")
+    a = p.parse_args(argv)
+    runs, skipped = metrics.load_runs(a.runs)
+    for line in skipped:
+        print(line, file=sys.stderr)
+    if not runs:
+        raise SystemExit("no run directory with online evaluations among the arguments")
+    table = build(runs)
+    text = markdown(table)
+    print(text)
+    if a.out:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "tables.md").write_text(text)
+        write_csv(table, a.out / "tables.csv")
+        print(f"wrote {a.out / 'tables.md'} and {a.out / 'tables.csv'}", file=sys.stderr)
+    return text
+
+
+if __name__ == "__main__":
+    main()

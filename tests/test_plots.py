@@ -1,0 +1,135 @@
+"""plots/metrics.py, tables.py and curves.py on synthetic run directories with known numbers."""
+
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "plots"))
+import curves  # noqa: E402
+import metrics  # noqa: E402
+import tables  # noqa: E402
+
+# online success at steps 0, 100, ..., 800 of an 800-step online phase: the thesis's windows scale to
+# early <= 200, late >= 700, final at 800, the 350K point at 700
+CURVE = [0.8, 0.3, 0.5, 0.1, 0.6, 0.7, 0.4, 0.9, 0.7]
+
+
+def write_run(path, algo="cql", env="pen-binary", seed=0, success=CURVE, online_steps=800, every=100, offline=(),
+              wall_per_step=4.5, **config):
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"algo": algo, "env": env, "seed": seed, "online_steps": online_steps,
+                                                  "run_dir": str(path), "alpha_on": 1.0, **config}))
+    rows = [f"offline,{s},{v},0,0" for s, v in offline]
+    rows += [f"online,{k * every},{v},-1,{1000 + k * every * wall_per_step}" for k, v in enumerate(success)]
+    (path / "evals.csv").write_text("phase,step,success_rate,return,wall_time\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def test_every_metric_equals_its_hand_computed_value(tmp_path):
+    m = metrics.run_metrics(metrics.read_run(write_run(tmp_path / "r")))
+    assert m["offline"] == 0.8
+    assert m["cf_early"] == pytest.approx(0.8 - 0.3)  # min over steps 0..200
+    assert m["cf_all"] == pytest.approx(0.8 - 0.1)  # min over the whole run
+    assert m["asymptotic"] == pytest.approx((0.9 + 0.7) / 2)  # steps 700 and 800
+    assert (m["final"], m["final_350"]) == (0.7, 0.9)
+    assert m["hours"] == pytest.approx(800 * 4.5 / 3600)
+
+
+def test_an_unfinished_run_has_no_final_numbers_but_keeps_its_early_window(tmp_path):
+    run = metrics.read_run(write_run(tmp_path / "r", success=CURVE[:4]))  # stopped at step 300
+    m = metrics.run_metrics(run)
+    assert not run.finished and m["cf_early"] == pytest.approx(0.5)
+    assert all(math.isnan(m[k]) for k in ("cf_all", "asymptotic", "final", "final_350", "hours"))
+    early = metrics.run_metrics(metrics.read_run(write_run(tmp_path / "r2", success=CURVE[:2])))
+    assert math.isnan(early["cf_early"])  # has not reached the end of the early window
+
+
+@pytest.mark.parametrize("case,expected", [("missing", "not a directory"), ("no-config", "no config.json"),
+                                           ("bad-json", "not valid JSON"), ("no-evals", "no evals.csv"),
+                                           ("bad-evals", "malformed"), ("offline-only", "offline-only")])
+def test_a_directory_without_numbers_says_why(tmp_path, case, expected):
+    d = tmp_path / case
+    if case != "missing":
+        d.mkdir()
+    if case in ("bad-json",):
+        (d / "config.json").write_text("{")
+    if case in ("no-evals", "bad-evals", "offline-only"):
+        (d / "config.json").write_text(json.dumps({"algo": "cql", "env": "pen-binary",
+                                                   "online_steps": 0 if case == "offline-only" else 800}))
+    if case == "bad-evals":
+        (d / "evals.csv").write_text("phase,step\nonline,zero\n")
+    if case == "offline-only":
+        (d / "evals.csv").write_text("phase,step,success_rate,return,wall_time\nonline,0,0.5,0,0\n")
+    with pytest.raises(metrics.RunError, match=expected):
+        metrics.read_run(d)
+
+
+def test_seed_summary_and_aggregates():
+    s = metrics.seed_summary([0.2, 0.4, 0.6, float("nan")])
+    assert s["n"] == 3 and s["mean"] == pytest.approx(0.4) and s["se"] == pytest.approx(0.2 / math.sqrt(3))
+    assert 0.2 <= s["ci_low"] < 0.4 < s["ci_high"] <= 0.6
+    assert metrics.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # the middle four of eight: 3, 4, 5, 6
+    assert metrics.iqm([0, 0, 0, 1, 1, 100, 1, 1]) == pytest.approx(0.75)  # the 100 is cut: mean of 0, 1, 1, 1
+    agg = metrics.aggregate({"a": [0.0, 0.2], "b": [1.0, 1.0]})
+    assert agg["mean"] == pytest.approx(0.55) and agg["iqm"] == pytest.approx(0.6)  # middle of 0, .2, 1, 1
+    # stratified: every bootstrap sample keeps both of b's 1.0s, so the mean can never fall below 0.5
+    assert agg["mean_ci"][0] >= 0.5 - 1e-9 and agg["mean_ci"][1] <= 0.6 + 1e-9
+
+
+def comparison(tmp_path):
+    """Two tasks; cql 3 seeds, anchor with two settings (2 seeds and 1 unfinished), sac missing a seed."""
+    runs = []
+    for task, lr in (("pen-binary", 3e-4), ("door-binary", 1e-4)):  # per-task presets differ: no column split
+        for seed in range(3):
+            runs.append(write_run(tmp_path / task / f"cql{seed}", "cql", task, seed, critic_lr=lr,
+                                  success=[0.8, 0.6, 0.6, 0.6, 0.7, 0.7, 0.7, 0.7, 0.7 + 0.1 * seed]))
+            runs.append(write_run(tmp_path / task / f"anchor{seed}", "anchor", task, seed, critic_lr=lr, t_kl=1600,
+                                  success=[0.8, 0.8, 0.8, 0.8, 0.9, 0.9, 0.9, 0.9, 0.9]))
+            if seed < 2:
+                runs.append(write_run(tmp_path / task / f"sac{seed}", "sac", task, seed, success=[0.0] * 9))
+        runs.append(write_run(tmp_path / task / "anchor-long", "anchor", task, 0, critic_lr=lr, t_kl=4000,
+                              success=[0.8, 0.2, 0.2]))
+    return runs
+
+
+def test_tables_columns_best_cells_and_flags(tmp_path, capsys):
+    runs = comparison(tmp_path)
+    text = tables.main([str(r) for r in runs] + ["-o", str(tmp_path / "out")])
+    header = next(line for line in text.splitlines() if line.startswith("| task"))
+    assert header == "| task | anchor t_kl=1600 | anchor t_kl=4000 † | cql | sac |"
+    f1 = text.split("**Table F.1")[1].split("**Table")[0]
+    pen = next(line for line in f1.splitlines() if line.startswith("| pen-binary"))
+    # anchor t_kl=1600 ends at 0.9 on every seed: best and bold; cql 0.7/0.8/0.9 -> 0.80 ± 0.06; sac (n=2)
+    assert pen == "| pen-binary | **0.90 ± 0.00** | – | 0.80 ± 0.06 | 0.00 ± 0.00 (n=2) |"
+    f5 = text.split("**Table F.5")[1].split("**Table")[0]
+    pen = next(line for line in f5.splitlines() if line.startswith("| pen-binary"))
+    # lowest failure is best: sac and anchor t_kl=1600 never drop (ties both bold); the unfinished run's
+    # early window is complete (steps 0-200), so it counts there
+    assert pen == "| pen-binary | **0.00 ± 0.00** | 0.60 ± 0.00 (n=1) | 0.20 ± 0.00 | **0.00 ± 0.00** (n=2) |"
+    assert "all tasks: IQM [95% CI]" in text and "† anchor t_kl=4000: unfinished" in text
+    csv_text = (tmp_path / "out" / "tables.csv").read_text()
+    assert "F.1,pen-binary,cql,3,0.8" in csv_text and (tmp_path / "out" / "tables.md").read_text() == text
+
+
+def test_the_figure_has_a_panel_per_task_and_the_aggregate_with_a_line_per_column(tmp_path):
+    runs = comparison(tmp_path)
+    panels = curves.main([str(r) for r in runs] + ["-o", str(tmp_path / "c.png")])
+    assert list(panels) == ["door-binary", "pen-binary", "all tasks (mean)"]
+    for lines in panels.values():
+        assert lines == ["anchor t_kl=1600 (3 seeds)", "anchor t_kl=4000 (1 seed)", "cql (3 seeds)", "sac (2 seeds)"]
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+
+
+def test_offline_curves_come_from_the_loaded_offline_jobs(tmp_path):
+    job = write_run(tmp_path / "off" / "s0", online_steps=0, success=[0.5], offline=[(100, 0.1), (200, 0.4)])
+    runs = [write_run(tmp_path / f"r{k}", algo, load_offline=str(job / "offline.pt")) for k, algo in
+            enumerate(["cql", "anchor"])]
+    panels = curves.main([str(r) for r in runs] + ["-o", str(tmp_path / "c.png"), "--offline"])
+    assert panels["pen-binary: offline phase"] == ["cql pretraining (1 seed)"]  # one job, counted once
+    steps, success = curves.offline_curves([metrics.read_run(r) for r in runs])[("pen-binary", "cql pretraining")]
+    assert steps.tolist() == [100, 200] and success.tolist() == [[0.1, 0.4]]

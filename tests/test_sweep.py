@@ -1,0 +1,164 @@
+"""algos/sweep.py: grid expansion, dependencies, run directories, and real tiny sweeps on the local executor."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+import sweep
+from conftest import ROOT
+
+GRIDS = ROOT / "algos" / "grids"
+
+TINY_GRID = """
+root = "{root}"
+tasks = ["pointmaze-umaze"]
+seeds = [0]
+algos = {algos}
+[flags]
+num-critics = 2
+critic-hidden = [16, 16]
+actor-hidden = [16, 16]
+batch-size = 32
+eval-episodes = 1
+log-every = 20
+checkpoint-every = {checkpoint_every}
+device = "cpu"
+[offline]
+offline-steps = 60
+offline-eval-every = 30
+[online]
+online-steps = {online_steps}
+eval-every = 60
+[algo.cql]
+cql-n-actions = 2
+warmup-steps = 40
+[algo.anchor]
+cql-n-actions = 2
+warmup-steps = 40
+[algo.sac]
+warmup-steps = 40
+"""
+
+
+def write_grid(tmp_path, algos=("cql", "anchor"), online_steps=120, checkpoint_every=30):
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    path = tmp_path / "grid.toml"
+    path.write_text(TINY_GRID.format(root=tmp_path / "runs", algos=list(algos), online_steps=online_steps,
+                                     checkpoint_every=checkpoint_every).replace("'", '"'))
+    return path
+
+
+def launch(grid, *flags, **kw):
+    return subprocess.run([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5", *flags],
+                          capture_output=True, text=True, cwd=ROOT, **kw)
+
+
+def test_the_pen_grid_pretrains_once_per_pretraining_algorithm_and_seed():
+    jobs = sweep.load_grid(GRIDS / "pen_binary_cpu.toml")
+    offline = [j for j in jobs if j.kind == "offline"]
+    online = [j for j in jobs if j.kind == "online"]
+    assert len(offline) == 9 and len(online) == 21  # cql, calql, iql x 3 seeds; 7 algorithms x 3 seeds
+    assert jobs[:9] == offline  # offline jobs come first
+    for job in online:
+        pre = sweep.PRETRAINED_BY[job.algo]
+        if pre is None:
+            assert job.after is None
+        else:
+            assert (job.after.algo, job.after.seed, job.after.task) == (pre, job.seed, job.task)
+            argv = job.argv("python", 1)
+            assert argv[argv.index("--load-offline") + 1] == str(job.after.run_dir / "offline.pt")
+    for job in offline:
+        argv = job.argv("python", 1)
+        assert argv[argv.index("--online-steps") + 1] == "0" and "--load-offline" not in argv
+    # anchor, cql and porl share seed 0's CQL job
+    shared = {j.after.run_dir for j in online if j.seed == 0 and j.algo in ("cql", "anchor", "porl")}
+    assert len(shared) == 1
+    assert len({j.run_dir for j in jobs}) == len(jobs)
+
+
+def test_the_thesis_grid_expands_to_the_papers_comparison():
+    jobs = sweep.load_grid(GRIDS / "thesis.toml")
+    assert sum(j.kind == "offline" for j in jobs) == 9 * 5 * 3 and sum(j.kind == "online" for j in jobs) == 7 * 9 * 5
+
+
+def test_run_directories_are_deterministic_and_follow_the_settings(tmp_path):
+    grid = write_grid(tmp_path)
+    first, again = sweep.load_grid(grid), sweep.load_grid(grid)
+    assert [j.run_dir for j in first] == [j.run_dir for j in again]
+    grid.write_text(grid.read_text().replace("offline-steps = 60", "offline-steps = 70"))
+    changed = sweep.load_grid(grid)
+    # a new offline setting makes a new offline job and new online runs (they start from it)
+    assert all(a.run_dir != b.run_dir for a, b in zip(first, changed))
+    grid.write_text(grid.read_text().replace("[algo.anchor]\n", "[algo.anchor]\nt-kl = 30\n"))
+    anchor_only = sweep.load_grid(grid)
+    assert [j.run_dir != k.run_dir for j, k in zip(changed, anchor_only)] == [False, False, True]
+
+
+@pytest.mark.parametrize("edit,message", [
+    (("cql-n-actions = 2\nwarmup-steps", "cql-n-actionz = 2\nwarmup-steps"), "--cql-n-actionz is not a flag of algos/cql.py"),
+    (('tasks = ["pointmaze-umaze"]', 'tasks = ["pen-binaryy"]'), "unknown task 'pen-binaryy'"),
+    (('algos = ["cql", "anchor"]', 'algos = ["cql", "ddpg"]'), "unknown algorithm 'ddpg'"),
+    (("seeds = [0]", "seeds = [0"), "not valid TOML"),
+    (("seeds = [0]", "seeds = []"), "`seeds` must be a non-empty list"),
+    (("[online]", "[onlin]"), "unknown key(s) ['onlin']"),
+])
+def test_a_bad_grid_is_refused_with_what_is_wrong(tmp_path, edit, message):
+    grid = write_grid(tmp_path)
+    grid.write_text(grid.read_text().replace(*edit))
+    with pytest.raises(SystemExit) as err:
+        sweep.load_grid(grid)
+    assert message in str(err.value)
+    with pytest.raises(SystemExit, match="no such file"):
+        sweep.load_grid(tmp_path / "nope.toml")
+
+
+def test_dry_run_prints_every_command_in_order_with_its_dependency(tmp_path):
+    out = launch(write_grid(tmp_path), "--dry-run")
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == "[1] offline cql pointmaze-umaze s0: new"
+    assert lines[2] == "[2] cql/default pointmaze-umaze s0: new, after [1]"
+    assert lines[4] == "[3] anchor/default pointmaze-umaze s0: new, after [1]"
+    assert "algos/anchor.py --env pointmaze-umaze --seed 0" in lines[5] and "--load-offline" in lines[5]
+    assert not (tmp_path / "runs").exists()  # nothing ran
+
+
+def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resumes_a_killed_one(pointmaze_data,
+                                                                                                tmp_path):
+    grid = write_grid(tmp_path)
+    out = launch(grid, "--max-parallel", "2", timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    jobs = sweep.load_grid(grid)
+    offline, cql_run, anchor_run = (j.run_dir for j in jobs)
+    assert (offline / "offline.pt").exists() and all((d / "final.pt").exists() for d in (cql_run, anchor_run))
+    loaded = {torch.load(d / "final.pt", weights_only=False)["args"]["load_offline"] for d in (cql_run, anchor_run)}
+    assert loaded == {str(offline / "offline.pt")}
+    stamps = {p: p.stat().st_mtime_ns for p in tmp_path.glob("runs/pointmaze-umaze/**/*") if p.is_file()}
+
+    again = launch(grid, "--max-parallel", "2", timeout=120)
+    assert again.returncode == 0 and "3 of 3 jobs already finished; 0 to run" in again.stdout
+    assert stamps == {p: p.stat().st_mtime_ns for p in tmp_path.glob("runs/pointmaze-umaze/**/*")
+                      if p.is_file()}  # no run file written or added
+
+    # a longer SAC run, killed (the sweep and everything under it) once it has saved an online checkpoint
+    grid = write_grid(tmp_path / "sac", algos=("sac",), online_steps=4000, checkpoint_every=100)
+    run_dir = sweep.load_grid(grid)[0].run_dir
+    proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (run_dir / "config.json").exists() and not (run_dir / "final.pt").exists()
+    assert "interrupted: resumes" in launch(grid, "--dry-run").stdout
+    out = launch(grid, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    log = (run_dir.parent / f"{run_dir.name}.log").read_text()
+    assert f"--resume {run_dir}" in log and "resumed from" in log and (run_dir / "final.pt").exists()
