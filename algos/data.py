@@ -269,6 +269,19 @@ class TaskEnv:
         reward = float(self.task.train_reward(raw)) if self.train else raw
         return map_observation(self.task, self.layout, obs), reward, terminated, bool(truncated), {"success": success}
 
+    def run_episodes(self, policy, seeds: list[int]) -> list[tuple[float, float]]:
+        """(success, raw return) of one episode per reset seed, one after the other; policy: obs [o] -> action [A]."""
+        results = []
+        for seed in seeds:
+            obs, done, step_successes, total = self.reset(seed=seed), False, [], 0.0
+            while not done:
+                obs, reward, terminated, truncated, info = self.step(policy(obs))
+                step_successes.append(info["success"])
+                total += reward
+                done = terminated or truncated
+            results.append((episode_success(self.task.name, step_successes), total))
+        return results
+
     def close(self):
         self.env.close()
 
@@ -305,6 +318,108 @@ def episode_success(task_name: str, step_successes: list[float]) -> float:
         return float(step_successes[-1])
     return float(max(step_successes))
 
+
+
+def default_eval_envs(episodes: int, threads: int) -> int:
+    """--eval-envs 0 (auto): one evaluation worker per core the run's torch threads leave free, at most one per
+    episode; 1 (sequential, in the run's process) when no core is free."""
+    spare = (os.cpu_count() or 1) - max(threads, 1)
+    return max(1, min(episodes, spare))
+
+
+def _eval_gym_env(task_name: str, layout: str, start_cell, goal_cell):
+    """An evaluation TaskEnv as a gymnasium.Env, built inside a vector-env worker."""
+    gym = _gym()
+
+    class EvalEnv(gym.Env):
+        def __init__(self):
+            self.inner = make_env(task_name, layout, train=False, start_cell=start_cell, goal_cell=goal_cell)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.inner.observation_dim,), np.float32)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (self.inner.action_dim,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return self.inner.reset(seed=seed), {}
+
+        def step(self, action):
+            return self.inner.step(action)
+
+        def close(self):
+            self.inner.close()
+
+    return EvalEnv()
+
+
+class VectorEvalEnv:
+    """num_envs evaluation envs in subprocess workers (gymnasium's AsyncVectorEnv, autoreset off).
+
+    run_episodes plays episode k from reset seed seeds[k] on whichever worker is free and asks the policy for
+    one env's action at a time, so every episode meets exactly the arithmetic of a sequential evaluation: the
+    per-episode results equal TaskEnv's, N workers just play N episodes at once.
+    """
+
+    def __init__(self, task_name: str, layout: str, num_envs: int, start_cell=None, goal_cell=None):
+        import functools
+
+        gym = _gym()
+        self.task = get_task(task_name)
+        self.num_envs = num_envs
+        self.observation_dim, self.action_dim = observation_dim(self.task, layout), self.task.action_dim
+        factory = functools.partial(_eval_gym_env, task_name, layout, start_cell, goal_cell)
+        # spawn, not fork: the parent holds torch (and perhaps CUDA) state that a forked worker must not inherit
+        self.envs = gym.vector.AsyncVectorEnv([factory] * num_envs, context="spawn", shared_memory=False,
+                                              autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+    def run_episodes(self, policy, seeds: list[int]) -> list[tuple[float, float]]:
+        """(success, raw return) of one episode per seed; policy maps one observation [o] to one action [A]."""
+        n = self.num_envs
+        results: list = [None] * len(seeds)
+        episode_of = [-1] * n  # the episode each worker plays (-1: idle)
+        successes: list[list[float]] = [[] for _ in range(n)]
+        returns = [0.0] * n
+        next_episode = 0
+
+        def start(mask):
+            nonlocal next_episode
+            reset_seeds = [None] * n
+            for i in np.flatnonzero(mask):
+                if next_episode < len(seeds):
+                    episode_of[i], reset_seeds[i] = next_episode, seeds[next_episode]
+                    successes[i], returns[i] = [], 0.0
+                    next_episode += 1
+                else:
+                    episode_of[i] = -1
+            return self.envs.reset(seed=reset_seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})[0]
+
+        obs = start(np.ones(n, dtype=bool))
+        while any(e >= 0 for e in episode_of):
+            actions = np.zeros((n, self.action_dim), dtype=np.float32)  # idle workers step with zeros, ignored
+            for i in range(n):
+                if episode_of[i] >= 0:
+                    actions[i] = policy(obs[i])
+            obs, rewards, terminated, truncated, info = self.envs.step(actions)
+            finished = np.zeros(n, dtype=bool)
+            for i in range(n):
+                if episode_of[i] < 0:
+                    continue
+                successes[i].append(float(info["success"][i]))
+                returns[i] += float(rewards[i])
+                if terminated[i] or truncated[i]:
+                    results[episode_of[i]] = (episode_success(self.task.name, successes[i]), returns[i])
+                    finished[i] = True
+            if finished.any():
+                fresh = start(finished)
+                obs = np.where(finished[:, None], fresh, obs)
+        return results
+
+    def close(self):
+        self.envs.close()
+
+
+def make_eval_env(task_name: str, layout: str, num_envs: int, start_cell=None, goal_cell=None):
+    """The evaluation env: a TaskEnv (num_envs 1) or a VectorEvalEnv of num_envs workers."""
+    if num_envs <= 1:
+        return make_env(task_name, layout, train=False, start_cell=start_cell, goal_cell=goal_cell)
+    return VectorEvalEnv(task_name, layout, num_envs, start_cell, goal_cell)
 
 # ---- offline data ----
 @dataclass

@@ -13,6 +13,7 @@ The paper's own lengths, epsilon and UTD were not at hand: the defaults are a pr
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
@@ -87,6 +88,10 @@ class Args:
     """actor Adam learning rate"""
     critic_lr: float = 3e-4
     """critic Adam learning rate"""
+    online_actor_lr: Optional[float] = None
+    """actor learning rate from the start of the online phase (default --actor-lr; thesis Fig. 3.3)"""
+    online_critic_lr: Optional[float] = None
+    """critic learning rate from the start of the online phase (default --critic-lr; thesis Fig. 3.3)"""
     temperature_lr: float = 1e-4
     """entropy temperature Adam learning rate"""
     init_temperature: float = 1.0
@@ -98,6 +103,10 @@ class Args:
     """hidden sizes of each critic member (LayerNorm + ReLU)"""
     actor_hidden: tuple[int, ...] = (256, 256)
     """hidden sizes of the actor (LayerNorm + ReLU)"""
+    critic_layernorm: bool = True
+    """LayerNorm in the critic's hidden layers (--no-critic-layernorm: without; thesis Fig. 3.3)"""
+    actor_layernorm: bool = True
+    """LayerNorm in the actor's hidden layers (--no-actor-layernorm: without; thesis Fig. 3.3)"""
     # LOGGING
     eval_every: int = 2_500
     """online env steps between evaluations (and one at online step 0)"""
@@ -109,6 +118,16 @@ class Args:
     """steps between TensorBoard scalars and the progress line"""
     checkpoint_every: int = 5_000
     """steps between resumable checkpoints (online: at the next episode end)"""
+    save_offline_every: int = 0
+    """offline gradient steps between kept offline checkpoints offline_{step}.pt, each loadable with
+    --load-offline: fine-tuning from policies of different quality (thesis Fig. 5.6); 0: offline.pt only"""
+    diagnostics: bool = False
+    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every --log-every
+    steps to diagnostics.csv, and keep actor and critic snapshots for SQOR / SQOG (plots/diagnostics.py)"""
+    snapshot_every: int = 1_000
+    """with --diagnostics: online steps between actor + critic snapshots (diagnostics/step_{t}.pt)"""
+    snapshot_until: int = 30_000
+    """with --diagnostics: the last online step with a snapshot (the thesis's first 30K; final.pt is the last)"""
     # CQL SPECIFIC
     alpha_off: float = 5.0
     """CQL penalty weight offline"""
@@ -126,6 +145,11 @@ class Args:
     """target of the logsumexp - Q(data) gap, with --cql-lagrange"""
     max_target_backup: bool = False
     """TD target: max over cql_n_actions next actions of the min over 2 target members (antmaze)"""
+    critic_shift_alpha: float = 0.0
+    """alpha_KL of Eq. 3.5: online, the critic loss adds alpha_KL E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .))
+    to the frozen offline critic (0: off)"""
+    critic_shift_actions: int = 10
+    """fixed uniform actions (drawn once from --seed) that, with the data action, make the softmax's action set"""
     offline_ratio: float = 0.0
     """share of offline transitions in online batches (0: no offline replay, the thesis's setting)"""
     # PORL SPECIFIC (project choices: the pre-sample stage is as long as the other methods' warm-up, so every
@@ -202,13 +226,13 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
 class Actor(nn.Module):
-    """Tanh-squashed Gaussian policy: MLP (LayerNorm, ReLU) -> mean and log-std."""
+    """Tanh-squashed Gaussian policy: MLP (LayerNorm unless layernorm=False, ReLU) -> mean and log-std."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], layernorm: bool = True):
         super().__init__()
         layers, d = [], obs_dim
         for h in hidden:
-            layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()]
+            layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()] if layernorm else [nn.Linear(d, h), nn.ReLU()]
             d = h
         self.trunk = nn.Sequential(*layers)
         self.mean = nn.Linear(d, act_dim)
@@ -241,9 +265,10 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """num_critics Q-networks on concat(s, a) held as stacked weights: one batched matmul per layer."""
+    """num_critics Q-networks on concat(s, a) held as stacked weights: one batched matmul per layer.
+    Hidden layers: LayerNorm with a per-member scale and shift (unless layernorm=False), then ReLU."""
 
-    def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int):
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True):
         super().__init__()
         sizes = (in_dim, *hidden, 1)
         self.num_critics = num_critics
@@ -253,8 +278,8 @@ class CriticEnsemble(nn.Module):
             bound = 1.0 / math.sqrt(fan_in)  # the nn.Linear default, per member
             self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
-        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden])
-        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden])
+        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
+        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
@@ -274,6 +299,8 @@ class CriticEnsemble(nn.Module):
             x = torch.baddbmm(b, x, w)  # [M, N, out]
             if k < len(scales):
                 x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:]), scales[k]).relu_()
+            elif k < len(weights) - 1:  # a hidden layer without LayerNorm
+                x = x.relu_()
         return x.squeeze(-1)
 
 
@@ -297,9 +324,9 @@ class Agent:
 
 
 def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
-    actor = Actor(obs_dim, act_dim, args.actor_hidden).to(device)
-    critic = CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics).to(device)
-    target_critic = CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics).to(device)
+    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.actor_layernorm).to(device)
+    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics,
+                                            args.critic_layernorm).to(device) for _ in range(2))
     target_critic.load_state_dict(critic.state_dict())
     target_critic.requires_grad_(False)
     log_temperature = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
@@ -387,9 +414,11 @@ def temperature_loss(agent: Agent, log_prob: torch.Tensor, target_entropy: float
 
 
 def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
-                train_actor: bool = True) -> dict[str, torch.Tensor]:
+                train_actor: bool = True, critic_shift: tuple | None = None) -> dict[str, torch.Tensor]:
     """One gradient step of critic, actor and temperature (critic only with train_actor False: the
-    pre-sample stage); returns detached losses (no host sync)."""
+    pre-sample stage); returns detached losses (no host sync).
+
+    critic_shift: (Q_off, fixed actions) to add the penalty of Eq. 3.5 (online, --critic-shift-alpha > 0)."""
     obs = batch["obs"]
     act_dim = batch["actions"].shape[-1]
     use_cql = cql_alpha > 0
@@ -404,7 +433,10 @@ def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, 
         penalty, multiplier_loss = cql_penalty(agent, gap, cql_alpha, args)
     else:
         gap = penalty = multiplier_loss = torch.zeros((), device=obs.device)
-    critic_total = critic_td + penalty
+    shift = torch.zeros((), device=obs.device)
+    if critic_shift is not None:
+        shift = critic_shift_kl(agent.critic, critic_shift[0], obs, batch["actions"], critic_shift[1])
+    critic_total = critic_td + penalty + args.critic_shift_alpha * shift
     agent.critic_optimizer.zero_grad(set_to_none=True)
     critic_total.backward()
     agent.critic_optimizer.step()
@@ -429,6 +461,7 @@ def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, 
         torch._foreach_lerp_(target_params, params, args.tau)
     return {
         "losses/critic_td": critic_td.detach(), "losses/cql_gap": gap.detach().mean(), "losses/cql_penalty": penalty.detach(),
+        "losses/critic_shift": shift.detach(),
         "losses/actor": policy_loss.detach(), "losses/temperature": alpha_loss.detach(), "losses/q_data": q_data.detach().mean(),
         "charts/temperature": temperature, "charts/entropy": -log_prob.detach().mean(),
     }
@@ -540,7 +573,12 @@ def save_atomic(obj: dict, path: Path) -> None:
 def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
     """What an offline checkpoint must share with the run that loads it."""
     return {"env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "num_critics": args.num_critics,
-            "critic_hidden": list(args.critic_hidden), "actor_hidden": list(args.actor_hidden)}
+            "critic_hidden": list(args.critic_hidden), "actor_hidden": list(args.actor_hidden),
+            "critic_layernorm": args.critic_layernorm, "actor_layernorm": args.actor_layernorm}
+
+
+# what a checkpoint written before an entry existed had: LayerNorm was always on
+ARCHITECTURE_DEFAULTS = {"critic_layernorm": True, "actor_layernorm": True}
 
 
 def agent_state(agent: Agent) -> dict:
@@ -564,11 +602,12 @@ def load_offline_checkpoint(path: str, expected: dict) -> dict:
     checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     if "architecture" not in checkpoint:
         raise SystemExit(f"--load-offline {path}: not an offline checkpoint of algos/ (no 'architecture' entry)")
-    mismatches = [f"{k}: checkpoint {checkpoint['architecture'].get(k)!r}, this run {v!r}"
-                  for k, v in expected.items() if checkpoint["architecture"].get(k) != v]
+    saved = {**ARCHITECTURE_DEFAULTS, **checkpoint["architecture"]}
+    mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items() if saved.get(k) != v]
     if mismatches:
         raise SystemExit(f"--load-offline {path} does not fit this run:\n  " + "\n  ".join(mismatches)
-                         + "\n(pass the matching --env / --num-critics / --critic-hidden / --actor-hidden)")
+                         + "\n(pass the matching --env / --num-critics / --critic-hidden / --actor-hidden / "
+                         "--[no-]critic-layernorm / --[no-]actor-layernorm)")
     return checkpoint
 
 
@@ -581,6 +620,100 @@ def check_finite(losses: dict[str, torch.Tensor], phase: str, step: int, run_dir
         last = str(checkpoint) if checkpoint.exists() else "none yet"
         raise NonFiniteLoss(f"non-finite {', '.join(bad)} at {phase} step {step}; stopped without training on. "
                             f"Last good checkpoint: {last} (continue with --resume {run_dir})")
+
+
+def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
+    """The online phase's learning rates (--online-actor-lr / --online-critic-lr), also over a loaded checkpoint's."""
+    for optimizer, lr in ((agent.actor_optimizer, actor_lr), (agent.critic_optimizer, critic_lr)):
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+
+
+def frozen_critic(agent: Agent, offline_path: Path, device: torch.device) -> CriticEnsemble:
+    """The offline critic Q_off, frozen: a copy (no RNG draw, as for pi_off) loaded from the offline checkpoint."""
+    critic = copy.deepcopy(agent.critic).requires_grad_(False)
+    critic.load_state_dict(torch.load(offline_path, map_location=device, weights_only=False)["agent"]["critic"])
+    return critic
+
+
+def fixed_shift_actions(num_actions: int, act_dim: int, seed: int, device: torch.device) -> torch.Tensor:
+    """The uniform actions of the critic-shift softmax, drawn once by a generator of their own from the seed,
+    so that neither the penalty nor the diagnostic moves the training random stream: [K, A]."""
+    generator = torch.Generator().manual_seed(seed)
+    return (torch.rand(num_actions, act_dim, generator=generator) * 2 - 1).to(device)
+
+
+def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor,
+                    fixed_actions: torch.Tensor) -> torch.Tensor:
+    """E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .)) (thesis Eq. 3.5), gradients into Q only.
+
+    The softmax runs over each state's data action and the K fixed actions; Q and Q_off are the ensemble
+    means. obs [B, o], actions [B, A], fixed_actions [K, A].
+    """
+    batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
+    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)  # [B, K+1, A]
+    flat_obs, flat_actions = obs.repeat_interleave(k + 1, 0), candidates.reshape(-1, act_dim)
+    with torch.no_grad():
+        log_p = F.log_softmax(offline_critic(flat_obs, flat_actions).mean(0).view(batch_size, k + 1), -1)
+    log_q = F.log_softmax(critic(flat_obs, flat_actions).mean(0).view(batch_size, k + 1), -1)
+    return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
+
+
+class CriticDiagnostics:
+    """--diagnostics (thesis §3.3), online: Q-update volatility and the critic shift, every --log-every steps in
+    TensorBoard and diagnostics.csv, and actor + critic snapshots for SQOR / SQOG (plots/diagnostics.py).
+
+    Volatility_t = sqrt(m_t / (1 - beta^t)), m_t = beta m_(t-1) + (1 - beta) mean_batch (Q_(t+1) - Q_t)^2 with
+    beta 0.9, Q the ensemble mean on the update's own batch before and after its critic step(s). No random
+    draws and no host sync per update: a run's numbers are the same with and without it.
+    """
+
+    BETA = 0.9
+
+    def __init__(self, args: Args, run_dir: Path, state: dict, offline_critic: CriticEnsemble | None,
+                 fixed_actions: torch.Tensor | None, device: torch.device):
+        self.args, self.run_dir, self.state = args, run_dir, state
+        self.offline_critic, self.fixed_actions = offline_critic, fixed_actions
+        state.setdefault("volatility_ema", torch.zeros(()))  # kept in the run's state, so that it resumes
+        state.setdefault("volatility_updates", 0)
+        state.setdefault("diagnostics_rows", [])  # rewritten whole, as evals.csv: a resume repeats no row
+        state["volatility_ema"] = state["volatility_ema"].to(device)
+        self.batch: dict[str, torch.Tensor] | None = None
+
+    @torch.no_grad()
+    def before(self, agent: Agent, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return agent.critic(batch["obs"], batch["actions"]).mean(0)  # [B]
+
+    @torch.no_grad()
+    def after(self, agent: Agent, batch: dict[str, torch.Tensor], q_before: torch.Tensor) -> None:
+        change = (agent.critic(batch["obs"], batch["actions"]).mean(0) - q_before).pow(2).mean()
+        self.state["volatility_ema"].mul_(self.BETA).add_((1 - self.BETA) * change)
+        self.state["volatility_updates"] += 1
+        self.batch = batch
+
+    @torch.no_grad()
+    def log(self, logger: "Logger", agent: Agent, step: int) -> None:
+        if self.batch is None:
+            return
+        updates = self.state["volatility_updates"]
+        values = {"diagnostics/q_volatility": (self.state["volatility_ema"] / (1 - self.BETA ** updates)).sqrt()}
+        if self.offline_critic is not None:
+            values["diagnostics/critic_shift"] = critic_shift_kl(agent.critic, self.offline_critic, self.batch["obs"],
+                                                                 self.batch["actions"], self.fixed_actions)
+        values = {k: float(v) for k, v in values.items()}
+        logger.scalars(values, step)
+        self.state["diagnostics_rows"].append({"step": step, **{k.split("/")[1]: v for k, v in values.items()}})
+        with open(self.run_dir / "diagnostics.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, list(self.state["diagnostics_rows"][-1]))
+            writer.writeheader()
+            writer.writerows(self.state["diagnostics_rows"])
+
+    def snapshot(self, agent: Agent, step: int) -> None:
+        """Actor and critic at online step t (Q_t, pi_t of SQOR / SQOG), on the --snapshot-every schedule."""
+        if step % self.args.snapshot_every == 0 and step <= self.args.snapshot_until:
+            (self.run_dir / "diagnostics").mkdir(exist_ok=True)
+            save_atomic({"step": step, "actor": agent.actor.state_dict(), "critic": agent.critic.state_dict()},
+                        self.run_dir / "diagnostics" / f"step_{step}.pt")
 
 
 class Logger:
@@ -745,6 +878,8 @@ def main(args: Args) -> Path:
                 last_log = step
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
                 logger.eval("offline", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+            if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
+                save_agent(run_dir / f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
             if step % args.checkpoint_every == 0 and step < args.offline_steps:
                 save_checkpoint()
         save_agent(run_dir / "offline.pt")
@@ -755,6 +890,14 @@ def main(args: Args) -> Path:
     if not state.get("critic_reset"):
         agent = keep_only_the_actor(agent, args, obs_dim, act_dim, device)
         state["critic_reset"] = True
+    set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
+    offline_critic = None
+    if args.critic_shift_alpha > 0 or args.diagnostics:
+        offline_critic = frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device)
+    fixed_actions = fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device)
+    critic_shift = (offline_critic, fixed_actions) if args.critic_shift_alpha > 0 else None
+    diagnostics = None if not args.diagnostics else CriticDiagnostics(args, run_dir, state, offline_critic, fixed_actions,
+                                                                      device)
     obs = env.reset(seed=episode_seed(args, state["episode"]))
     last_log, updates_since_log, evaluated_at = state["step"], 0, -1
     while state["step"] < args.online_steps:
@@ -762,6 +905,8 @@ def main(args: Args) -> Path:
         if step % args.eval_every == 0 and evaluated_at != step:
             logger.eval("online", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
             evaluated_at = step
+        if diagnostics:
+            diagnostics.snapshot(agent, step)
         presampling = step < args.presample_steps
         if presampling:
             action = explore_action(agent.actor, obs, args.epsilon, device)
@@ -774,13 +919,18 @@ def main(args: Args) -> Path:
         state["step"] = step = step + 1
         utd = args.presample_utd if presampling else args.utd
         for _ in range(utd):
-            losses = update(agent, mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio),
-                            args.alpha_on, args, not presampling)
+            batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
+            q_before = diagnostics.before(agent, batch) if diagnostics else None
+            losses = update(agent, batch, args.alpha_on, args, not presampling, critic_shift)
             check_finite(losses, "online", step, run_dir)
+            if diagnostics:
+                diagnostics.after(agent, batch, q_before)
         updates_since_log += utd
         if step % args.log_every == 0:
             if updates_since_log:
                 logger.scalars(losses, step)
+                if diagnostics:
+                    diagnostics.log(logger, agent, step)
             logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
                             args.presample_utd * max(args.presample_steps - step, 0)
                             + args.utd * (args.online_steps - max(step, args.presample_steps)))

@@ -45,10 +45,11 @@ def test_shared_sections_are_byte_identical(other):
         assert section(reference, "replay and evaluation") == section(ALGOS / f"{other}.py", "replay and evaluation")
 
 
-# sac.py's diff is mostly the deleted CQL term and offline phase: its additions are held to 40 lines.
+# sac.py's diff is mostly deletions (the CQL term, the offline phase, the Chapter 3 controls that need one):
+# its additions are held to 40 lines. iql.py lacks the critic-shift penalty and the CQL term (thesis §3.3 is CQL's).
 @pytest.mark.parametrize("base,other,limit,added_limit", [("cql", "anchor", 120, 120), ("cql", "calql", 160, 160),
-                                                          ("cql", "sac", 170, 40), ("calql", "wsrl", 120, 120),
-                                                          ("cql", "porl", 120, 120), ("cql", "iql", 250, 250)])
+                                                          ("cql", "sac", 200, 40), ("calql", "wsrl", 120, 120),
+                                                          ("cql", "porl", 120, 120), ("cql", "iql", 280, 280)])
 def test_diff_against_the_base_file_stays_small(base, other, limit, added_limit):
     out = subprocess.run(["diff", str(ALGOS / f"{base}.py"), str(ALGOS / f"{other}.py")], capture_output=True,
                          text=True).stdout

@@ -81,6 +81,14 @@ def test_the_pen_grid_pretrains_once_per_pretraining_algorithm_and_seed():
     assert len({j.run_dir for j in jobs}) == len(jobs)
 
 
+def test_the_chapter3_grid_reuses_the_pen_grids_cql_offline_jobs_and_its_cql_run():
+    pen = {j.run_dir for j in sweep.load_grid(GRIDS / "pen_binary_cpu.toml")}
+    chapter3 = sweep.load_grid(GRIDS / "pen_binary_chapter3.toml")
+    shared = [j for j in chapter3 if j.run_dir in pen]
+    assert [(j.kind, j.variant) for j in shared] == [("offline", "offline")] * 3 + [("online", "default")] * 3
+    assert len(chapter3) == 3 + 6 * 3
+
+
 def test_the_thesis_grid_expands_to_the_papers_comparison():
     jobs = sweep.load_grid(GRIDS / "thesis.toml")
     assert sum(j.kind == "offline" for j in jobs) == 9 * 5 * 3 and sum(j.kind == "online" for j in jobs) == 7 * 9 * 5

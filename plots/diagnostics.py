@@ -1,0 +1,194 @@
+"""Critic diagnostics of thesis §3.3 (Fig. 3.6-3.7) from runs made with --diagnostics.
+
+  python plots/diagnostics.py runs/sweeps/pen-binary-chapter3/pen-binary/cql-noreplay-noalpha-*/s* -o diag.png
+
+Per run and per saved snapshot t (diagnostics/step_{t}.pt: actor pi_t and critic Q_t), on up to --states
+states of the online buffer collected by step t (drawn with a fixed seed from the final checkpoint's buffer):
+  Delta_t(s)     = Q_t(s, a_t) - Q_t(s, a_off)          a_t ~ pi_t(.|s), a_off ~ pi_off(.|s)
+  Delta_final(s) = Q_final(s, a_t) - Q_final(s, a_off)  Q_final: the critic of final.pt
+  SQOR(t) = share of states with Delta_t > 0 and Delta_final < 0
+  SQOG(t) = mean |Delta_t - Delta_final| over the states where the two signs differ (0 if none)
+Q is the ensemble mean; pi_off the offline checkpoint's actor (--load-offline, else the run's offline.pt).
+Writes RUN_DIR/sqor_sqog.csv and a figure: success, SQOR, SQOG, and from diagnostics.csv the Q-update
+volatility and the critic shift, mean over the seeds of each variant (shaded: min to max), the step of the
+largest drop of the mean success marked by a dashed line in every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import dataclasses
+import importlib
+import re
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
+import metrics  # noqa: E402
+
+
+def preference_gaps(critic, obs, a_t, a_off):
+    """Q(s, a_t) - Q(s, a_off) with Q the ensemble mean: [N]."""
+    return critic(obs, a_t).mean(0) - critic(obs, a_off).mean(0)
+
+
+def sqor_sqog(delta_t, delta_final) -> tuple[float, float]:
+    """The spurious Q-optimism ratio and gap of §3.3 from the two preference gaps over the same states."""
+    delta_t, delta_final = np.asarray(delta_t, dtype=float), np.asarray(delta_final, dtype=float)
+    sqor = float(np.mean((delta_t > 0) & (delta_final < 0)))
+    mismatch = np.sign(delta_t) != np.sign(delta_final)
+    sqog = float(np.abs(delta_t - delta_final)[mismatch].mean()) if mismatch.any() else 0.0
+    return sqor, sqog
+
+
+def build_agent(run_dir: Path, device="cpu"):
+    """The run's algorithm module and a fresh agent of its architecture (weights are loaded by the caller)."""
+    import torch
+
+    config = metrics.read_run(run_dir).config
+    module = importlib.import_module(config["algo"])
+    fields = {f.name: f for f in dataclasses.fields(module.Args)}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k in fields}
+    args = module.Args(**values)
+    final = torch.load(run_dir / "final.pt", map_location=device, weights_only=False)
+    arch = final["architecture"]
+    make = getattr(module, "make_iql_agent", None) or module.make_agent
+    return module, args, make(args, arch["obs_dim"], arch["act_dim"], torch.device(device)), final
+
+
+def run_diagnostics(run_dir: Path, num_states: int = 1000, seed: int = 0) -> list[dict]:
+    """SQOR and SQOG at every snapshot of a --diagnostics run; also written to RUN_DIR/sqor_sqog.csv."""
+    import torch
+
+    run_dir = Path(run_dir)
+    snapshots = sorted((run_dir / "diagnostics").glob("step_*.pt"), key=lambda p: int(re.findall(r"\d+", p.name)[0]))
+    if not snapshots:
+        raise metrics.RunError(f"{run_dir}: no diagnostics/step_*.pt snapshots (run it with --diagnostics)")
+    if not (run_dir / "final.pt").exists():
+        raise metrics.RunError(f"{run_dir}: no final.pt yet (SQOR / SQOG need the final critic)")
+    module, args, agent, final = build_agent(run_dir)
+    offline_path = Path(args.load_offline) if args.load_offline else run_dir / "offline.pt"
+    offline_actor = copy.deepcopy(agent.actor)
+    offline_actor.load_state_dict(torch.load(offline_path, map_location="cpu", weights_only=False)["agent"]["actor"])
+    final_critic = copy.deepcopy(agent.critic)
+    final_critic.load_state_dict(final["agent"]["critic"])
+    buffer = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)["online_buffer"]
+    rows = []
+    for path in snapshots:
+        snapshot = torch.load(path, map_location="cpu", weights_only=False)
+        step = snapshot["step"]
+        available = min(step, buffer["size"])
+        if available == 0:
+            continue  # no online state has been collected at step 0
+        generator = torch.Generator().manual_seed(seed + step)
+        idx = torch.randperm(available, generator=generator)[:num_states]
+        obs = buffer["obs"][idx]
+        agent.actor.load_state_dict(snapshot["actor"])
+        agent.critic.load_state_dict(snapshot["critic"])
+        with torch.no_grad():
+            torch.manual_seed(seed + step)  # the policies sample from torch's global stream
+            a_t, a_off = agent.actor.eval().act(obs, deterministic=False), offline_actor.eval().act(obs, deterministic=False)
+            delta_t = preference_gaps(agent.critic, obs, a_t, a_off).numpy()
+            delta_final = preference_gaps(final_critic, obs, a_t, a_off).numpy()
+        sqor, sqog = sqor_sqog(delta_t, delta_final)
+        rows.append({"step": step, "sqor": sqor, "sqog": sqog, "states": len(idx)})
+    with open(run_dir / "sqor_sqog.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, ["step", "sqor", "sqog", "states"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def read_diagnostics_csv(run_dir: Path) -> dict[str, np.ndarray]:
+    path = Path(run_dir) / "diagnostics.csv"
+    if not path.exists():
+        return {}
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+
+def largest_drop_step(steps: np.ndarray, success: np.ndarray) -> int:
+    """The evaluation step right after the largest fall between two consecutive evaluations."""
+    drops = success[:-1] - success[1:]
+    return int(steps[1:][np.argmax(drops)]) if len(drops) else int(steps[0])
+
+
+def plot(groups: dict, path: Path) -> dict[str, int]:
+    """groups: label -> [(run, sqor rows, diagnostics columns)]; returns the marked step per label."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [("success", "success rate"), ("sqor", "SQOR"), ("sqog", "SQOG"), ("q_volatility", "Q-update volatility"),
+            ("critic_shift", "critic shift KL(Q_off || Q)")]
+    fig, axes = plt.subplots(len(rows), len(groups), figsize=(4.5 * len(groups), 2.2 * len(rows)), squeeze=False,
+                             sharex="col")
+    marks = {}
+    for col, (label, members) in enumerate(sorted(groups.items())):
+        def band(ax, series):  # series: [(x, y)] per seed, on their common x
+            common = sorted(set.intersection(*(set(x.tolist()) for x, _ in series)))
+            if not common:
+                return
+            ys = np.stack([y[np.isin(x, common)] for x, y in series])
+            ax.plot(common, ys.mean(0))
+            ax.fill_between(common, ys.min(0), ys.max(0), alpha=0.2, linewidth=0)
+        success = [(r.steps, r.success) for r, _, _ in members]
+        common = sorted(set.intersection(*(set(x.tolist()) for x, _ in success)))
+        mean_success = np.stack([y[np.isin(x, common)] for x, y in success]).mean(0)
+        marks[label] = largest_drop_step(np.array(common), mean_success)
+        for row, (key, title) in enumerate(rows):
+            ax = axes[row][col]
+            if key == "success":
+                band(ax, success)
+            elif key in ("sqor", "sqog"):
+                band(ax, [(np.array([x["step"] for x in s]), np.array([x[key] for x in s])) for _, s, _ in members if s])
+            else:
+                band(ax, [(d["step"], d[key]) for _, _, d in members if key in d])
+            ax.axvline(marks[label], color="k", linestyle="--", linewidth=0.8)
+            ax.set_ylabel(title, fontsize=8)
+            if row == 0:
+                ax.set_title(f"{label} ({len(members)} seed{'s' * (len(members) != 1)})", fontsize=9)
+        axes[-1][col].set_xlabel("online env step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return marks
+
+
+def main(argv: list[str] | None = None) -> dict[str, int]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="run directories made with --diagnostics")
+    p.add_argument("-o", "--out", type=Path, required=True, help="image file to write")
+    p.add_argument("--states", type=int, default=1000, help="online-buffer states per snapshot")
+    a = p.parse_args(argv)
+    runs, skipped = metrics.load_runs(a.runs)
+    labels = metrics.label_runs(runs)
+    groups = defaultdict(list)
+    for run in runs:
+        try:
+            rows = run_diagnostics(run.dir, a.states)
+        except metrics.RunError as e:
+            skipped.append(f"skipping {run.dir}: {e}")
+            continue
+        groups[f"{run.task}: {labels[run.dir]}"].append((run, rows, read_diagnostics_csv(run.dir)))
+    for line in skipped:
+        print(line, file=sys.stderr)
+    if not groups:
+        raise SystemExit("no run with diagnostics snapshots and a final.pt among the arguments")
+    marks = plot(groups, a.out)
+    for label, step in marks.items():
+        print(f"{label}: largest drop of the mean success at online step {step}")
+    print(f"wrote {a.out}")
+    return marks
+
+
+if __name__ == "__main__":
+    main()
