@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 # Before torch loads OpenMP: idle OpenMP threads sleep instead of spin-waiting, so that runs side by side
 # do not slow each other down (36x measured on 2 cores; README, Speed). A value the user set wins.
@@ -61,6 +61,8 @@ class Args:
     """torch device; auto picks cuda when available"""
     compile: bool = False
     """torch.compile the update step"""
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"
+    """torch.compile mode with --compile; reduce-overhead replays the update as a CUDA graph (capturable Adam)"""
     threads: int = 0
     """CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N"""
     track: bool = False
@@ -112,6 +114,9 @@ class Args:
     """online env steps between evaluations (and one at online step 0)"""
     eval_episodes: int = 10
     """episodes per evaluation (deterministic actions, separate eval env)"""
+    eval_envs: int = 0
+    """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free, at
+    most --eval-episodes; 1: one after the other in this process); the results are the same"""
     offline_eval_every: int = 5_000
     """offline gradient steps between evaluations during pretraining (0: none)"""
     log_every: int = 1_000
@@ -331,12 +336,14 @@ def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> 
     target_critic.requires_grad_(False)
     log_temperature = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
     log_cql_multiplier = torch.zeros((), device=device, requires_grad=True)
+    # a CUDA graph replays the optimiser step too: Adam must then keep its step count on the device
+    capturable = device.type == "cuda" and args.compile and args.compile_mode == "reduce-overhead"
     return Agent(
         actor, critic, target_critic, log_temperature, log_cql_multiplier,
-        torch.optim.Adam(actor.parameters(), lr=args.actor_lr, foreach=True),
-        torch.optim.Adam(critic.parameters(), lr=args.critic_lr, foreach=True),
-        torch.optim.Adam([log_temperature], lr=args.temperature_lr),
-        torch.optim.Adam([log_cql_multiplier], lr=args.critic_lr),
+        torch.optim.Adam(actor.parameters(), lr=args.actor_lr, foreach=True, capturable=capturable),
+        torch.optim.Adam(critic.parameters(), lr=args.critic_lr, foreach=True, capturable=capturable),
+        torch.optim.Adam([log_temperature], lr=args.temperature_lr, capturable=capturable),
+        torch.optim.Adam([log_cql_multiplier], lr=args.critic_lr, capturable=capturable),
     )
 
 
@@ -538,20 +545,17 @@ def mixed_batch(online_buffer: ReplayBuffer, offline_buffer: ReplayBuffer, batch
 EVAL_SEED = 1_000_000  # eval episode k resets with EVAL_SEED + k: every evaluation sees the same starts
 
 
-def evaluate(actor: Actor, env: data.TaskEnv, episodes: int, device: torch.device) -> tuple[float, float]:
-    """Mean success (the task's metric) and mean raw return of deterministic episodes."""
-    successes, returns = [], []
-    for k in range(episodes):
-        obs, done, step_successes, total = env.reset(seed=EVAL_SEED + k), False, [], 0.0
-        while not done:
-            action = actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0]
-            obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
-            step_successes.append(info["success"])
-            total += reward
-            done = terminated or truncated
-        successes.append(data.episode_success(env.task.name, step_successes))
-        returns.append(total)
-    return float(np.mean(successes)), float(np.mean(returns))
+def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int,
+             device: torch.device) -> tuple[float, float]:
+    """Mean success (the task's metric) and mean raw return of deterministic episodes: one after the other in
+    this process (a TaskEnv) or --eval-envs at once in worker processes (a VectorEvalEnv), episode for episode
+    the same results (the actor is asked for one env's action at a time either way)."""
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0].cpu().numpy()
+
+    results = env.run_episodes(policy, [EVAL_SEED + k for k in range(episodes)])  # [(success, return)]
+    return float(np.mean([r[0] for r in results])), float(np.mean([r[1] for r in results]))
 
 
 def episode_seed(args: Args, episode: int) -> int:
@@ -611,15 +615,34 @@ def load_offline_checkpoint(path: str, expected: dict) -> dict:
     return checkpoint
 
 
-def check_finite(losses: dict[str, torch.Tensor], phase: str, step: int, run_dir: Path) -> None:
-    """Stop at once on a non-finite loss: one host sync per update, the only one in the loop."""
-    values = torch.stack([v.float() for v in losses.values()])
-    if not bool(torch.isfinite(values).all()):
-        bad = [k for k, v in zip(losses, values.tolist()) if not math.isfinite(v)]
-        checkpoint = run_dir / "checkpoint.pt"
-        last = str(checkpoint) if checkpoint.exists() else "none yet"
-        raise NonFiniteLoss(f"non-finite {', '.join(bad)} at {phase} step {step}; stopped without training on. "
-                            f"Last good checkpoint: {last} (continue with --resume {run_dir})")
+class FiniteGuard:
+    """Stops a run at a non-finite loss without a host sync per update: update() ORs each loss's
+    non-finiteness into a flag on the device; check() reads the flags (every --log-every steps and before
+    anything is saved), so the run stops naming the loss and the steps it happened between, and nothing
+    trained after it reaches a checkpoint."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+        self.flags: torch.Tensor | None = None  # [losses] bool, on the device
+        self.names: list[str] = []
+        self.since = ("offline", 0)
+
+    def update(self, losses: dict[str, torch.Tensor], phase: str, step: int) -> None:
+        if list(losses) != self.names:  # another update function's losses: settle the last ones first
+            self.check(phase, step)
+            self.names = list(losses)
+        bad = ~torch.isfinite(torch.stack([v.float() for v in losses.values()]))
+        self.flags = bad if self.flags is None else self.flags | bad
+
+    def check(self, phase: str, step: int) -> None:
+        if self.flags is not None and bool(self.flags.any()):  # the host sync, once per check
+            bad = [name for name, flag in zip(self.names, self.flags.tolist()) if flag]
+            checkpoint = self.run_dir / "checkpoint.pt"
+            last = str(checkpoint) if checkpoint.exists() else "none yet"
+            raise NonFiniteLoss(f"non-finite {', '.join(bad)} between {self.since[0]} step {self.since[1]} and {phase} "
+                                f"step {step}; stopped without saving what it trained. Last good checkpoint: {last} "
+                                f"(continue with --resume {self.run_dir})")
+        self.flags, self.since = None, (phase, step)
 
 
 def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
@@ -815,7 +838,8 @@ def main(args: Args) -> Path:
     maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
     try:
         env = data.make_env(args.env, offline.layout, train=True, **maze)
-        eval_env = data.make_env(args.env, offline.layout, train=False, **maze)
+        eval_env = data.make_eval_env(args.env, offline.layout, args.eval_envs or data.default_eval_envs(
+            args.eval_episodes, torch.get_num_threads()), **maze)
     except ValueError as e:
         raise SystemExit(f"error: --maze-start / --maze-goal: {e}") from None
     obs_dim, act_dim = env.observation_dim, env.action_dim
@@ -825,7 +849,7 @@ def main(args: Args) -> Path:
 
     # agent
     agent = make_agent(args, obs_dim, act_dim, device)
-    update = torch.compile(update_step) if args.compile else update_step
+    update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
     state = {"phase": "offline", "step": 0, "episode": 0, "eval_rows": []}
     checkpoint_path = run_dir / "checkpoint.pt"
@@ -854,12 +878,15 @@ def main(args: Args) -> Path:
     if not args.resume:
         (run_dir / "config.json").write_text(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2))
     logger = Logger(args, run_dir, state["eval_rows"])
+    guard = FiniteGuard(run_dir)
 
     def save_agent(path: Path) -> None:  # offline.pt / final.pt: the agent and what it must match to be loaded
+        guard.check(state["phase"], state["step"])  # nothing trained after a non-finite loss is saved
         save_atomic({"agent": agent_state(agent), "algo": ALGO, "architecture": architecture(args, obs_dim, act_dim),
                      "args": dataclasses.asdict(args)}, path)
 
     def save_checkpoint() -> None:
+        guard.check(state["phase"], state["step"])
         save_atomic({"agent": agent_state(agent), "online_buffer": online_buffer.state_dict(),
                      "torch_rng": torch.get_rng_state(), "state": state,
                      "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, checkpoint_path)
@@ -869,10 +896,11 @@ def main(args: Args) -> Path:
         last_log = state["step"]
         while state["step"] < args.offline_steps:
             losses = update(agent, offline_buffer.sample(args.batch_size), args.alpha_off, args)
-            check_finite(losses, "offline", state["step"], run_dir)
+            guard.update(losses, "offline", state["step"])
             state["step"] += 1
             step = state["step"]
             if step % args.log_every == 0 or step == args.offline_steps:
+                guard.check("offline", step)
                 logger.scalars(losses, step)
                 logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
                 last_log = step
@@ -922,11 +950,12 @@ def main(args: Args) -> Path:
             batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
             q_before = diagnostics.before(agent, batch) if diagnostics else None
             losses = update(agent, batch, args.alpha_on, args, not presampling, critic_shift)
-            check_finite(losses, "online", step, run_dir)
+            guard.update(losses, "online", step)
             if diagnostics:
                 diagnostics.after(agent, batch, q_before)
         updates_since_log += utd
         if step % args.log_every == 0:
+            guard.check("online", step)
             if updates_since_log:
                 logger.scalars(losses, step)
                 if diagnostics:

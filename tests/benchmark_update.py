@@ -1,7 +1,8 @@
 """Time the update step of an algorithm file on random data (not collected by pytest).
 
-  python tests/benchmark_update.py                 # cql.py, kitchen paper config and the PointMaze preset
+  python tests/benchmark_update.py                 # cql.py: kitchen paper config, CORL's CQL config, PointMaze
   python tests/benchmark_update.py --algo anchor --compile --device cuda
+  python tests/benchmark_update.py --project       # projected wall time of each domain's full online phase
 
 Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
 matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process.
@@ -74,7 +75,9 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, compile_: bool, label: str) -> None:
+def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, compile_: bool, label: str,
+              quiet: bool = False) -> float:
+    """Seconds per update (the best of ROUNDS windows); prints the rates unless quiet."""
     torch.manual_seed(0)
     agent = module.make_agent(args, obs_dim, act_dim, device)
     size = 100_000
@@ -100,8 +103,61 @@ def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, 
         sync(device)
         per_update = min(per_update, (time.perf_counter() - t0) / count)
         plain = min(plain, plain_matmul_seconds(shapes, device, reps=max(2, count // 2)))
-    print(f"{label:44s} {1 / per_update:8.1f} updates/s  {flops / per_update / 1e9:7.1f} GFLOP/s  "
-          f"plain bmm {flops / plain / 1e9:7.1f} GFLOP/s  fraction {plain / per_update:.2f}", flush=True)
+    if not quiet:
+        print(f"{label:44s} {1 / per_update:8.1f} updates/s  {flops / per_update / 1e9:7.1f} GFLOP/s  "
+              f"plain bmm {flops / plain / 1e9:7.1f} GFLOP/s  fraction {plain / per_update:.2f}", flush=True)
+    return per_update
+
+
+def env_step_seconds(task_name: str, steps: int = 300) -> float:
+    """Seconds per training-env step (physics and the task's rules) under uniform random actions."""
+    import numpy as np
+
+    import data
+
+    env = data.make_env(task_name)
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
+        if terminated or truncated:
+            env.reset()
+    seconds = (time.perf_counter() - t0) / steps
+    env.close()
+    return seconds
+
+
+PROJECT_TASKS = {"pointmaze": "pointmaze-medium", "antmaze": "antmaze-large-diverse", "kitchen": "kitchen-mixed",
+                 "adroit": "pen-binary"}
+
+
+def project(module, device, seconds: float, compile_: bool, eval_envs: int) -> None:
+    """Per domain: env steps x env-step cost + updates x update cost + evaluations x episodes x horizon x
+    env-step cost / eval_envs, at the algorithm file's preset for that domain's task."""
+    import data
+
+    print(f"projected online phase of {module.ALGO}.py at each domain's preset on {device}"
+          f"{' (compiled)' if compile_ else ''}, evaluation on {eval_envs} worker(s); evaluation episodes "
+          "counted at full length (an upper bound)")
+    print(f"{'task':24s} {'env step':>9s} {'update':>9s} {'online steps':>13s} {'updates':>9s} {'eval steps':>11s}"
+          f" {'env':>7s} {'updates':>8s} {'eval':>7s} {'total':>8s}")
+    for domain, task_name in PROJECT_TASKS.items():
+        args = module.preset(task_name)
+        task = data.get_task(task_name)
+        obs_dim = data.observation_dim(task, "minari")
+        step_s = env_step_seconds(task_name)
+        update_s = benchmark(module, dataclasses.replace(args), obs_dim, task.action_dim, device, seconds, compile_,
+                             task_name, quiet=True)
+        warmup = getattr(args, "warmup_steps", 0)
+        updates = args.utd * max(args.online_steps - warmup, 0)
+        evaluations = args.online_steps // args.eval_every + 1
+        eval_steps = evaluations * args.eval_episodes * task.horizon
+        env_h, update_h = args.online_steps * step_s / 3600, updates * update_s / 3600
+        eval_h = eval_steps * step_s / max(1, min(eval_envs, args.eval_episodes)) / 3600
+        print(f"{task_name:24s} {step_s * 1e3:7.2f}ms {update_s * 1e3:7.1f}ms {args.online_steps:13,d} {updates:9,d} "
+              f"{eval_steps:11,d} {env_h:6.2f}h {update_h:7.2f}h {eval_h:6.2f}h {env_h + update_h + eval_h:7.2f}h",
+              flush=True)
 
 
 ROUNDS = 3
@@ -113,15 +169,23 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--seconds", type=float, default=20.0, help="timing window per configuration")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd update step")
-    p.add_argument("--only", choices=["kitchen", "pointmaze"], default=None)
+    p.add_argument("--only", choices=["kitchen", "corl", "pointmaze"], default=None)
+    p.add_argument("--project", action="store_true", help="project each domain's full online phase instead")
+    p.add_argument("--eval-envs", type=int, default=1, help="with --project: evaluation workers")
     a = p.parse_args()
     module = importlib.import_module(a.algo)
     device = torch.device(a.device)
+    if a.project:
+        project(module, device, a.seconds, a.compile, a.eval_envs)
+        return
     print(f"{a.algo}.py update step on {device} ({torch.get_num_threads()} threads, OMP_WAIT_POLICY "
           f"{os.environ['OMP_WAIT_POLICY']}, torch {torch.__version__})")
     configs = {
         # the kitchen paper config: 10 critics 3x512, actor 3x512, batch 512, 10 + 10 + 10 CQL actions
         "kitchen": (module.preset("kitchen-mixed"), 59, 9),
+        # CORL's CQL (algorithms/offline/cql.py) on kitchen's shapes: 2 critics 3x256, actor 3x256, batch 256, 10+10+10
+        "corl": (dataclasses.replace(module.preset("kitchen-mixed"), num_critics=2, critic_hidden=(256, 256, 256),
+                                     actor_hidden=(256, 256, 256), batch_size=256), 59, 9),
         "pointmaze": (module.preset("pointmaze-medium"), 6, 2),
     }
     for name, (args, obs_dim, act_dim) in configs.items():

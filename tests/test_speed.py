@@ -11,24 +11,31 @@ import data
 from conftest import ALGO_FILES, tiny_args
 
 
-def to_goal(obs):
-    """A PointMaze controller toward the goal (obs: x, y, vx, vy, goal x, goal y): it reaches the goal from some
-    starts and not others, so episodes differ in success and length."""
-    return np.clip(3.0 * (obs[4:6] - obs[:2]) - 0.5 * obs[2:4], -1, 1).astype(np.float32)
+class ToGoal:
+    """A PointMaze controller toward the goal (obs: x, y, vx, vy, goal x, goal y) that records every observation
+    it is shown: the same episodes played in any order show it the same multiset of observations."""
+
+    def __init__(self):
+        self.seen = []
+
+    def __call__(self, obs):
+        self.seen.append(tuple(np.round(obs, 12)))
+        return np.clip(3.0 * (obs[4:6] - obs[:2]) - 0.5 * obs[2:4], -1, 1).astype(np.float32)
 
 
 def test_parallel_evaluation_gives_the_sequential_episodes():
     seeds = [1000 + k for k in range(7)]
-    sequential = data.make_eval_env("pointmaze-medium", "minari", 1).run_episodes(to_goal, seeds)
+    one, three = ToGoal(), ToGoal()
+    sequential = data.make_eval_env("pointmaze-medium", "minari", 1).run_episodes(one, seeds)
     env = data.make_eval_env("pointmaze-medium", "minari", 3)
     try:
         assert isinstance(env, data.VectorEvalEnv)
-        parallel = env.run_episodes(to_goal, seeds)
-        again = env.run_episodes(to_goal, seeds[:2])  # a second evaluation on the same workers
+        parallel = env.run_episodes(three, seeds)
+        again = env.run_episodes(ToGoal(), seeds[:2])  # a second evaluation on the same workers
     finally:
         env.close()
     assert parallel == sequential and again == sequential[:2]
-    assert len({r for r in sequential}) > 1  # the episodes differ, so a mix-up between them would show
+    assert sorted(one.seen) == sorted(three.seen) and len(set(one.seen)) > 100  # step for step the same episodes
 
 
 def test_auto_eval_envs_uses_the_cores_left_free(monkeypatch):
