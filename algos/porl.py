@@ -621,11 +621,11 @@ class FiniteGuard:
     anything is saved), so the run stops naming the loss and the steps it happened between, and nothing
     trained after it reaches a checkpoint."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, phase: str, step: int):
         self.run_dir = run_dir
         self.flags: torch.Tensor | None = None  # [losses] bool, on the device
         self.names: list[str] = []
-        self.since = ("offline", 0)
+        self.since = (phase, step)  # where the flags were last read
 
     def update(self, losses: dict[str, torch.Tensor], phase: str, step: int) -> None:
         if list(losses) != self.names:  # another update function's losses: settle the last ones first
@@ -878,7 +878,7 @@ def main(args: Args) -> Path:
     if not args.resume:
         (run_dir / "config.json").write_text(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2))
     logger = Logger(args, run_dir, state["eval_rows"])
-    guard = FiniteGuard(run_dir)
+    guard = FiniteGuard(run_dir, state["phase"], state["step"])
 
     def save_agent(path: Path) -> None:  # offline.pt / final.pt: the agent and what it must match to be loaded
         guard.check(state["phase"], state["step"])  # nothing trained after a non-finite loss is saved

@@ -139,7 +139,7 @@ def test_load_offline_skips_pretraining_and_checks_architecture(pointmaze_data, 
     assert "obs_dim" in str(err.value)
 
 
-def test_non_finite_loss_stops_at_once(pointmaze_data, tmp_path, monkeypatch):
+def test_non_finite_loss_stops_at_the_next_check(pointmaze_data, tmp_path, monkeypatch):
     real_update, calls = cql.update_step, {"n": 0}
 
     def poisoned(agent, batch, alpha, args):
@@ -150,13 +150,16 @@ def test_non_finite_loss_stops_at_once(pointmaze_data, tmp_path, monkeypatch):
         return losses
 
     monkeypatch.setattr(cql, "update_step", poisoned)
-    args = tiny_args(tmp_path)
+    args = tiny_args(tmp_path)  # log every 20 steps, checkpoint every 30
     with pytest.raises(cql.NonFiniteLoss) as err:
         cql.main(args)
     msg = str(err.value)
-    assert "losses/critic_td" in msg and "offline step 44" in msg
+    # the flags are read every --log-every steps and before each save: the NaN of update 45 (offline step 44)
+    # shows at the log of step 60, before that step's checkpoint, whose last good one is step 30's
+    assert "losses/critic_td" in msg and "between offline step 40 and offline step 60" in msg, msg
     assert str(Path(args.run_dir) / "checkpoint.pt") in msg
-    assert calls["n"] == 45  # it did not train on
+    assert calls["n"] == 60
+    assert torch.load(Path(args.run_dir) / "checkpoint.pt", weights_only=False)["state"]["step"] == 30
 
 
 def test_args_presets_and_flags():
