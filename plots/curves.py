@@ -1,7 +1,7 @@
 """Success curves from run directories, as the thesis's Fig. 5.1: one panel per task (and an aggregate).
 
-  python plots/curves.py runs/sweeps/pen-binary-cpu/*/*-*/s* -o curves.png
-  python plots/curves.py runs/sweeps/thesis/*/*-*/s* -o curves.png --offline   # also the offline phase
+  python plots/curves.py runs/sweeps/pen-binary-cpu/*/*-*/s*/ -o curves.png
+  python plots/curves.py runs/sweeps/thesis/*/*-*/s*/ -o curves.png --offline   # also the offline phase
 
 Per algorithm (and variant: the label names the settings that differ, as in tables.py): the mean success
 over seeds at each online evaluation step with a shaded 95 % percentile-bootstrap interval. With several

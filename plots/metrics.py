@@ -2,7 +2,8 @@
 
 Per run, from its online evaluations S(t) (thesis §2.2, Appendix F), with the windows of a 400K-step
 online phase scaled to the run's `online_steps` (a 8K run: 100K -> 2K, 350K -> 7K):
-  offline     S(0), the pretrained policy at online step 0 (Table F.3)
+  offline     S(0), the pretrained policy at online step 0 (Table F.3); this and the two catastrophic
+              failures are NaN ("–" in the tables) for a run without pretraining (sac.py)
   cf_early    catastrophic failure S(0) - min S(t) over 0 <= t <= 100K (Table F.5)
   cf_all      the same over the whole online phase (Table F.4)
   asymptotic  mean S(t) over 350K <= t <= 400K
@@ -58,6 +59,11 @@ class Run:
     @property
     def online_steps(self) -> int:
         return int(self.config["online_steps"])
+
+    @property
+    def pretrained(self) -> bool:
+        """Whether online step 0 is a pretrained policy (sac.py's runs start from scratch)."""
+        return bool(self.config.get("load_offline")) or self.config.get("offline_steps", 0) > 0
 
     @property
     def finished(self) -> bool:
@@ -124,8 +130,10 @@ def run_metrics(run: Run) -> dict[str, float]:
         return float(success[steps <= step][-1])
 
     reached_early = steps[-1] >= EARLY_WINDOW * n
-    return {"offline": float(s0), "cf_early": float(s0 - early.min()) if reached_early else math.nan,
-            "cf_all": float(s0 - success.min()) if reached_late else math.nan,
+    pretrained = run.pretrained  # without pretraining there is no offline success to lose (the thesis's "–")
+    return {"offline": float(s0) if pretrained else math.nan,
+            "cf_early": float(s0 - early.min()) if reached_early and pretrained else math.nan,
+            "cf_all": float(s0 - success.min()) if reached_late and pretrained else math.nan,
             "asymptotic": float(late.mean()) if reached_late and len(late) else math.nan,
             "final": at(n), "final_350": at(LATE_START * n),
             "hours": float(run.wall[-1] - run.wall[0]) / 3600 if reached_late else math.nan}

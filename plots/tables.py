@@ -1,7 +1,7 @@
 """The thesis's result tables from run directories: tasks as rows, algorithms (and variants) as columns.
 
-  python plots/tables.py runs/sweeps/pen-binary-cpu/*/*-*/s*              # Markdown on stdout
-  python plots/tables.py runs/sweeps/thesis/*/*-*/s* -o results/          # also results/tables.{md,csv}
+  python plots/tables.py runs/sweeps/pen-binary-cpu/*/*-*/s*/              # Markdown on stdout
+  python plots/tables.py runs/sweeps/thesis/*/*-*/s*/ -o results/          # also results/tables.{md,csv}
 
 Tables (metrics.py defines each, windows scaled to the runs' online phase):
   F.1 final success (400K)     F.2 final success (350K)     F.3 success at the end of the offline phase

@@ -22,8 +22,9 @@ CURVE = [0.8, 0.3, 0.5, 0.1, 0.6, 0.7, 0.4, 0.9, 0.7]
 def write_run(path, algo="cql", env="pen-binary", seed=0, success=CURVE, online_steps=800, every=100, offline=(),
               wall_per_step=4.5, **config):
     path.mkdir(parents=True)
+    pretraining = {} if algo == "sac" else {"offline_steps": 100}
     (path / "config.json").write_text(json.dumps({"algo": algo, "env": env, "seed": seed, "online_steps": online_steps,
-                                                  "run_dir": str(path), "alpha_on": 1.0, **config}))
+                                                  "run_dir": str(path), "alpha_on": 1.0, **pretraining, **config}))
     rows = [f"offline,{s},{v},0,0" for s, v in offline]
     rows += [f"online,{k * every},{v},-1,{1000 + k * every * wall_per_step}" for k, v in enumerate(success)]
     (path / "evals.csv").write_text("phase,step,success_rate,return,wall_time\n" + "\n".join(rows) + "\n")
@@ -108,9 +109,9 @@ def test_tables_columns_best_cells_and_flags(tmp_path, capsys):
     assert pen == "| pen-binary | **0.90 ± 0.00** | – | 0.80 ± 0.06 | 0.00 ± 0.00 (n=2) |"
     f5 = text.split("**Table F.5")[1].split("**Table")[0]
     pen = next(line for line in f5.splitlines() if line.startswith("| pen-binary"))
-    # lowest failure is best: sac and anchor t_kl=1600 never drop (ties both bold); the unfinished run's
-    # early window is complete (steps 0-200), so it counts there
-    assert pen == "| pen-binary | **0.00 ± 0.00** | 0.60 ± 0.00 (n=1) | 0.20 ± 0.00 | **0.00 ± 0.00** (n=2) |"
+    # lowest failure is best: anchor t_kl=1600 never drops; the unfinished run's early window is complete
+    # (steps 0-200), so it counts there; sac has no pretrained policy to lose (the thesis's "–")
+    assert pen == "| pen-binary | **0.00 ± 0.00** | 0.60 ± 0.00 (n=1) | 0.20 ± 0.00 | – |"
     assert "all tasks: IQM [95% CI]" in text and "† anchor t_kl=4000: unfinished" in text
     csv_text = (tmp_path / "out" / "tables.csv").read_text()
     assert "F.1,pen-binary,cql,3,0.8" in csv_text and (tmp_path / "out" / "tables.md").read_text() == text

@@ -1,5 +1,6 @@
 """Throughput features that must keep the numbers: parallel evaluation, the sync-free finiteness check."""
 
+import dataclasses
 import importlib
 
 import numpy as np
@@ -87,3 +88,14 @@ def test_a_non_finite_loss_stops_the_run_before_anything_trained_after_it_is_sav
         assert (order[saved["phase"]], saved["step"]) <= (order[phase], step), (saved["phase"], saved["step"], phase, step)
     assert not (run / "final.pt").exists()
     assert phase == "online" or not (run / "offline.pt").exists()
+
+
+def test_compile_mode_reaches_torch_compile_and_capturable_adam_only_for_cuda_graphs(pointmaze_data, tmp_path,
+                                                                                      monkeypatch):
+    modes = []
+    monkeypatch.setattr(torch, "compile", lambda fn, mode=None: modes.append(mode) or fn)
+    cql.main(tiny_args(cql, tmp_path, "c", compile=True, compile_mode="reduce-overhead", online_steps=40))
+    assert modes == ["reduce-overhead"]
+    args = dataclasses.replace(tiny_args(cql, tmp_path, "d"), compile=True, compile_mode="reduce-overhead")
+    agent = cql.make_agent(args, 6, 2, torch.device("cpu"))
+    assert not agent.critic_optimizer.defaults["capturable"]  # on the CPU no graph is captured
