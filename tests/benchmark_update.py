@@ -3,6 +3,7 @@
   python tests/benchmark_update.py                 # cql.py: kitchen paper config, CORL's CQL config, PointMaze
   python tests/benchmark_update.py --algo anchor --compile --device cuda
   python tests/benchmark_update.py --project       # projected wall time of each domain's full online phase
+  python tests/benchmark_update.py --eval kitchen-mixed --episodes 6 --eval-envs 2   # evaluation, 1 vs N workers
 
 Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
 matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process.
@@ -128,6 +129,25 @@ def env_step_seconds(task_name: str, steps: int = 300) -> float:
     return seconds
 
 
+def time_evaluation(module, task_name: str, episodes: int, eval_envs: int) -> None:
+    """Wall time of one evaluation (module.evaluate, a fresh actor of the task's preset) in the run's process
+    and on eval_envs workers; the results must agree."""
+    import data
+
+    args, task = module.preset(task_name), data.get_task(task_name)
+    agent = module.make_agent(args, data.observation_dim(task, "minari"), task.action_dim, torch.device("cpu"))
+    results = {}
+    for n in (1, eval_envs):
+        env = data.make_eval_env(task_name, "minari", n)
+        module.evaluate(agent.actor, env, 1, torch.device("cpu"))  # the workers' first episode starts them up
+        t0 = time.perf_counter()
+        results[n] = module.evaluate(agent.actor, env, episodes, torch.device("cpu"))
+        print(f"{task_name}: {episodes} episodes on {n} worker(s): {time.perf_counter() - t0:.1f} s "
+              f"(success {results[n][0]:.2f}, return {results[n][1]:.1f})", flush=True)
+        env.close()
+    assert results[1] == results[eval_envs], results
+
+
 PROJECT_TASKS = {"pointmaze": "pointmaze-medium", "antmaze": "antmaze-large-diverse", "kitchen": "kitchen-mixed",
                  "adroit": "pen-binary"}
 
@@ -171,10 +191,15 @@ def main() -> None:
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd update step")
     p.add_argument("--only", choices=["kitchen", "corl", "pointmaze"], default=None)
     p.add_argument("--project", action="store_true", help="project each domain's full online phase instead")
-    p.add_argument("--eval-envs", type=int, default=1, help="with --project: evaluation workers")
+    p.add_argument("--eval-envs", type=int, default=1, help="with --project or --eval: evaluation workers")
+    p.add_argument("--eval", default=None, metavar="TASK", help="time one evaluation on TASK instead")
+    p.add_argument("--episodes", type=int, default=20, help="with --eval: episodes")
     a = p.parse_args()
     module = importlib.import_module(a.algo)
     device = torch.device(a.device)
+    if a.eval:
+        time_evaluation(module, a.eval, a.episodes, max(2, a.eval_envs))
+        return
     if a.project:
         project(module, device, a.seconds, a.compile, a.eval_envs)
         return
