@@ -31,6 +31,7 @@ import hashlib
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -246,10 +247,16 @@ class RunJob(Checkpointable):
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads)}
         log = self.job.run_dir.parent / f"{self.job.run_dir.name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
+        pid_file = log.with_suffix(".pid")  # how a stopped local sweep finds the run to stop it too
         with open(log, "a") as f:
             f.write(f"$ {shlex.join(argv)}\n")
             f.flush()
-            rc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=REPO).returncode
+            process = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+            pid_file.write_text(str(process.pid))
+            try:
+                rc = process.wait()
+            finally:
+                pid_file.unlink(missing_ok=True)
         if rc != 0:
             raise RuntimeError(f"{self.job.name} exited with status {rc}; its output: {log}")
         return str(self.job.run_dir)
@@ -277,6 +284,9 @@ def run_local(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
     todo = [j for j in jobs if not j.finished]
     done, failed, running = [], [], {}
     start, total = time.time(), len(todo)
+    # Ctrl-C, or a kill of this process, stops the runs too (a background shell ignores SIGINT unless reset)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     print(f"[sweep] {len(jobs) - total} of {len(jobs)} jobs already finished; {total} to run, "
           f"{a.max_parallel} at a time, {threads} thread(s) each", flush=True)
     try:
@@ -305,9 +315,15 @@ def run_local(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
             if todo or running:
                 time.sleep(a.poll_s)
     except KeyboardInterrupt:
-        for handle in running.values():
+        for job, handle in running.items():
+            pid_file = job.run_dir.parent / f"{job.run_dir.name}.pid"
+            try:
+                os.kill(int(pid_file.read_text()), signal.SIGTERM)  # the algorithm file; its checkpoints stay
+            except (OSError, ValueError):
+                pass
             handle.cancel()
-        print("[sweep] interrupted: the same command continues (finished runs are skipped, the others resume)")
+        print("[sweep] interrupted: the same command continues (finished runs are skipped, the others resume)",
+              flush=True)
         return 130
     print(f"[sweep] {len(done)} finished, {len(failed)} failed, in {(time.time() - start) / 60:.1f} min", flush=True)
     return 1 if failed else 0

@@ -69,10 +69,10 @@ def test_wsrl_online_step_is_four_critic_steps_on_quarters_then_one_actor_step(m
     events, seen = [], []
     real_critic_step, real_soft_update = wsrl.critic_step, wsrl.soft_update
 
-    def critic_step(agent_, minibatch, args_):
+    def critic_step(agent_, minibatch, args_, critic_shift=None):
         events.append("critic")
         seen.append(minibatch["obs"])
-        return real_critic_step(agent_, minibatch, args_)
+        return real_critic_step(agent_, minibatch, args_, critic_shift)
 
     def soft_update(agent_, tau):
         events.append("target")

@@ -153,17 +153,28 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     assert stamps == {p: p.stat().st_mtime_ns for p in tmp_path.glob("runs/pointmaze-umaze/**/*")
                       if p.is_file()}  # no run file written or added
 
-    # a longer SAC run, killed (the sweep and everything under it) once it has saved an online checkpoint
+    # a longer SAC run; the sweep is stopped (SIGTERM to it alone) once the run has saved a checkpoint
     grid = write_grid(tmp_path / "sac", algos=("sac",), online_steps=4000, checkpoint_every=100)
     run_dir = sweep.load_grid(grid)[0].run_dir
     proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    pid_file = run_dir.parent / f"{run_dir.name}.pid"
     deadline = time.time() + 120
     while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     time.sleep(1.0)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    run_pid = int(pid_file.read_text())
+    proc.send_signal(signal.SIGTERM)
+    assert "interrupted: the same command continues" in proc.communicate(timeout=60)[0]
+    for _ in range(100):  # the run stops with the sweep instead of going on unwatched
+        try:
+            os.kill(run_pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("the run outlived its stopped sweep")
     assert (run_dir / "config.json").exists() and not (run_dir / "final.pt").exists()
     assert "interrupted: resumes" in launch(grid, "--dry-run").stdout
     out = launch(grid, timeout=300)
