@@ -1,6 +1,6 @@
 """Critic diagnostics of thesis §3.3 (Fig. 3.6-3.7) from runs made with --diagnostics.
 
-  python plots/diagnostics.py runs/sweeps/pen-binary-chapter3/pen-binary/cql-noreplay-noalpha-*/s* -o diag.png
+  python plots/diagnostics.py runs/sweeps/pen-binary-cpu/pen-binary/cql-noalpha-*/s*/ -o diag.png
 
 Per run and per saved snapshot t (diagnostics/step_{t}.pt: actor pi_t and critic Q_t), on up to --states
 states of the online buffer collected by step t (drawn with a fixed seed from the final checkpoint's buffer):
@@ -152,6 +152,8 @@ def plot(groups: dict, path: Path) -> dict[str, int]:
                 band(ax, [(np.array([x["step"] for x in s]), np.array([x[key] for x in s])) for _, s, _ in members if s])
             else:
                 band(ax, [(d["step"], d[key]) for _, _, d in members if key in d])
+            if key == "critic_shift" and ax.lines and all((line.get_ydata() > 0).all() for line in ax.lines):
+                ax.set_yscale("log")  # it spans orders of magnitude between penalty strengths
             ax.axvline(marks[label], color="k", linestyle="--", linewidth=0.8)
             ax.set_ylabel(title, fontsize=8)
             if row == 0:
