@@ -156,14 +156,15 @@ def label_runs(runs: list[Run]) -> dict[Path, str]:
     """Column label per run: the algorithm, plus the settings that differ between its runs of one task.
 
     Per-task presets (e.g. kitchen's and pen's learning rates) differ between tasks and do not split a
-    column; two runs of one task with different flags always do."""
+    column; two runs of one task with different flags always do. A setting missing from some runs'
+    config.json (they predate the flag, so ran at its default) is not compared."""
     labels = {}
     for algo in sorted({r.algo for r in runs}):
         mine = [r for r in runs if r.algo == algo]
         varying = set()
         for task in {r.task for r in mine}:
             configs = [settings(r) for r in mine if r.task == task]
-            keys = set().union(*configs)
+            keys = set.intersection(*(set(c) for c in configs))  # a flag newer than some runs is not compared
             varying |= {k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in configs}) > 1}
         for r in mine:
             s = settings(r)

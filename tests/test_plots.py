@@ -83,7 +83,8 @@ def test_seed_summary_and_aggregates():
 
 
 def comparison(tmp_path):
-    """Two tasks; cql 3 seeds, anchor with two settings (2 seeds and 1 unfinished), sac missing a seed."""
+    """Two tasks; cql 4 seeds (one with a flag the others predate), anchor with two settings (3 seeds and 1
+    unfinished), sac missing a seed."""
     runs = []
     for task, lr in (("pen-binary", 3e-4), ("door-binary", 1e-4)):  # per-task presets differ: no column split
         for seed in range(3):
@@ -95,6 +96,8 @@ def comparison(tmp_path):
                 runs.append(write_run(tmp_path / task / f"sac{seed}", "sac", task, seed, success=[0.0] * 9))
         runs.append(write_run(tmp_path / task / "anchor-long", "anchor", task, 0, critic_lr=lr, t_kl=4000,
                               success=[0.8, 0.2, 0.2]))
+        runs.append(write_run(tmp_path / task / "cql-newer", "cql", task, 3, critic_lr=lr, newer_flag=True,
+                              success=[0.8, 0.6, 0.6, 0.6, 0.7, 0.7, 0.7, 0.7, 0.8]))  # a flag the others predate
     return runs
 
 
@@ -105,16 +108,16 @@ def test_tables_columns_best_cells_and_flags(tmp_path, capsys):
     assert header == "| task | anchor t_kl=1600 | anchor t_kl=4000 † | cql | sac |"
     f1 = text.split("**Table F.1")[1].split("**Table")[0]
     pen = next(line for line in f1.splitlines() if line.startswith("| pen-binary"))
-    # anchor t_kl=1600 ends at 0.9 on every seed: best and bold; cql 0.7/0.8/0.9 -> 0.80 ± 0.06; sac (n=2)
-    assert pen == "| pen-binary | **0.90 ± 0.00** | – | 0.80 ± 0.06 | 0.00 ± 0.00 (n=2) |"
+    # anchor t_kl=1600 ends at 0.9 on every seed: best and bold; cql 0.7/0.8/0.9/0.8 -> 0.80 ± 0.04; sac (n=2)
+    assert pen == "| pen-binary | **0.90 ± 0.00** (n=3) | – | 0.80 ± 0.04 | 0.00 ± 0.00 (n=2) |"
     f5 = text.split("**Table F.5")[1].split("**Table")[0]
     pen = next(line for line in f5.splitlines() if line.startswith("| pen-binary"))
     # lowest failure is best: anchor t_kl=1600 never drops; the unfinished run's early window is complete
     # (steps 0-200), so it counts there; sac has no pretrained policy to lose (the thesis's "–")
-    assert pen == "| pen-binary | **0.00 ± 0.00** | 0.60 ± 0.00 (n=1) | 0.20 ± 0.00 | – |"
+    assert pen == "| pen-binary | **0.00 ± 0.00** (n=3) | 0.60 ± 0.00 (n=1) | 0.20 ± 0.00 | – |"
     assert "all tasks: IQM [95% CI]" in text and "† anchor t_kl=4000: unfinished" in text
     csv_text = (tmp_path / "out" / "tables.csv").read_text()
-    assert "F.1,pen-binary,cql,3,0.8" in csv_text and (tmp_path / "out" / "tables.md").read_text() == text
+    assert "F.1,pen-binary,cql,4,0.8" in csv_text and (tmp_path / "out" / "tables.md").read_text() == text
 
 
 def test_the_figure_has_a_panel_per_task_and_the_aggregate_with_a_line_per_column(tmp_path):
@@ -122,7 +125,7 @@ def test_the_figure_has_a_panel_per_task_and_the_aggregate_with_a_line_per_colum
     panels = curves.main([str(r) for r in runs] + ["-o", str(tmp_path / "c.png")])
     assert list(panels) == ["door-binary", "pen-binary", "all tasks (mean)"]
     for lines in panels.values():
-        assert lines == ["anchor t_kl=1600 (3 seeds)", "anchor t_kl=4000 (1 seed)", "cql (3 seeds)", "sac (2 seeds)"]
+        assert lines == ["anchor t_kl=1600 (3 seeds)", "anchor t_kl=4000 (1 seed)", "cql (4 seeds)", "sac (2 seeds)"]
     assert (tmp_path / "c.png").stat().st_size > 10_000
 
 
