@@ -23,6 +23,7 @@ import dataclasses
 import importlib
 import re
 import sys
+import textwrap
 from collections import defaultdict
 from pathlib import Path
 
@@ -157,10 +158,11 @@ def plot(groups: dict, path: Path) -> dict[str, int]:
             ax.axvline(marks[label], color="k", linestyle="--", linewidth=0.8)
             ax.set_ylabel(title, fontsize=8)
             if row == 0:
-                ax.set_title(f"{label} ({len(members)} seed{'s' * (len(members) != 1)})", fontsize=9)
+                title = f"{label} ({len(members)} seed{'s' * (len(members) != 1)})"
+                ax.set_title(textwrap.fill(title, 48), fontsize=9)
         axes[-1][col].set_xlabel("online env step")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=72)  # 5 rows per variant: a small file still
     plt.close(fig)
     return marks
 
