@@ -129,11 +129,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     p.add_argument("-o", "--out", type=Path, required=True, help="image file to write (.png, .pdf, .svg)")
     p.add_argument("--offline", action="store_true", help="add the offline-phase curves of the loaded offline jobs")
     a = p.parse_args(argv)
-    runs, skipped = metrics.load_runs(a.runs)
-    for line in skipped:
-        print(line, file=sys.stderr)
-    if not runs:
-        raise SystemExit("no run directory with online evaluations among the arguments")
+    runs = metrics.runs_from_arguments(a.runs)
     titles = plot(runs, a.out, offline=a.offline)
     print(f"wrote {a.out}: panels {', '.join(titles)}")
     return titles

@@ -226,3 +226,16 @@ def load_runs(run_dirs: list[Path]) -> tuple[list[Run], list[str]]:
         except RunError as e:
             skipped.append(f"skipping {d}: {e}")
     return runs, skipped
+
+
+def runs_from_arguments(run_dirs: list[Path]) -> list[Run]:
+    """The command-line scripts' load: the runs that give numbers, each skipped directory said on stderr, and a
+    clear stop when none is left."""
+    import sys
+
+    runs, skipped = load_runs(run_dirs)
+    for line in skipped:
+        print(line, file=sys.stderr)
+    if not runs:
+        raise SystemExit("no run directory with online evaluations among the arguments")
+    return runs

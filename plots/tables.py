@@ -124,11 +124,7 @@ def main(argv: list[str] | None = None) -> str:
     p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.json and evals.csv)")
     p.add_argument("-o", "--out", type=Path, default=None, help="also write OUT/tables.md and OUT/tables.csv")
     a = p.parse_args(argv)
-    runs, skipped = metrics.load_runs(a.runs)
-    for line in skipped:
-        print(line, file=sys.stderr)
-    if not runs:
-        raise SystemExit("no run directory with online evaluations among the arguments")
+    runs = metrics.runs_from_arguments(a.runs)
     table = build(runs)
     text = markdown(table)
     print(text)
