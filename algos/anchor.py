@@ -944,10 +944,10 @@ def main(args: Args) -> Path:
 
     # online phase: warm-up with the frozen pretrained policy, then UTD updates from the online buffer only
     set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
-    offline_critic = None
+    offline_critic = fixed_actions = None  # Q_off and the fixed actions of Eq. 3.5, when something uses them
     if args.critic_shift_alpha > 0 or args.diagnostics:
         offline_critic = frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device)
-    fixed_actions = fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device)
+        fixed_actions = fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device)
     critic_shift = (offline_critic, fixed_actions) if args.critic_shift_alpha > 0 else None
     diagnostics = None if not args.diagnostics else CriticDiagnostics(args, run_dir, state, offline_critic, fixed_actions,
                                                                       device)
