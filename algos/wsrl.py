@@ -63,6 +63,12 @@ class Args:
     """torch.compile the update step"""
     compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"
     """torch.compile mode with --compile; reduce-overhead replays the update as a CUDA graph (capturable Adam)"""
+    factor_first_layer: bool = False
+    """critic: obs @ W_obs once per state where a state meets several actions (CQL term, max backup, critic
+    shift), not once per pair; exact in real arithmetic, other float rounding (off: runs repeat earlier ones)"""
+    act_before_update: bool = False
+    """online: pick each step's action before the previous step's update, from the policy one update older, so
+    that on a GPU the env step overlaps the update (off: runs repeat earlier ones)"""
     threads: int = 0
     """CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N"""
     track: bool = False
@@ -267,12 +273,19 @@ class Actor(nn.Module):
 
 class CriticEnsemble(nn.Module):
     """num_critics Q-networks on concat(s, a) held as stacked weights: one batched matmul per layer.
-    Hidden layers: LayerNorm with a per-member scale and shift (unless layernorm=False), then ReLU."""
+    Hidden layers: LayerNorm with a per-member scale and shift (unless layernorm=False), then ReLU.
 
-    def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True):
+    factor_first_layer (--factor-first-layer): where one state is scored with several actions
+    (forward_actions), the first layer's observation half obs @ W_obs runs once per state and is added to
+    each of its actions' a @ W_act. The same function; the float sums differ in the last bits.
+    """
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True,
+                 factor_first_layer: bool = False):
         super().__init__()
         sizes = (in_dim, *hidden, 1)
         self.num_critics = num_critics
+        self.factor_first_layer = factor_first_layer
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
@@ -282,27 +295,55 @@ class CriticEnsemble(nn.Module):
         self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
         self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
 
+    def member_params(self, members: torch.Tensor | None, detach_params: bool) -> list[list[torch.Tensor]]:
+        """[weights, biases, norm scales, norm shifts] of the selected members (all when members is None)."""
+        params = [list(p) for p in (self.weights, self.biases, self.norm_scales, self.norm_shifts)]
+        if members is not None:
+            params = [[p[members] for p in group] for group in params]
+        if detach_params:
+            params = [[p.detach() for p in group] for group in params]
+        return params
+
+    @staticmethod
+    def after_first_layer(x: torch.Tensor, params: list[list[torch.Tensor]]) -> torch.Tensor:
+        """The rest of the network on the first layer's pre-activation x [M, N, h1] -> [M, N]."""
+        weights, biases, scales, shifts = params
+        for k in range(len(weights)):
+            if k > 0:
+                x = torch.baddbmm(biases[k], x, weights[k])  # [M, N, out]
+            if k < len(scales):
+                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:]), scales[k]).relu_()
+            elif k < len(weights) - 1:  # a hidden layer without LayerNorm
+                x = x.relu_()
+        return x.squeeze(-1)
+
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
         """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N].
 
         detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta).
         """
-        params = [list(p) for p in (self.weights, self.biases, self.norm_scales, self.norm_shifts)]
-        if members is not None:
-            params = [[p[members] for p in group] for group in params]
-        if detach_params:
-            params = [[p.detach() for p in group] for group in params]
-        weights, biases, scales, shifts = params
+        params = self.member_params(members, detach_params)
+        weights, biases = params[0], params[1]
         x = torch.cat([obs, action], -1)
         x = x.unsqueeze(0).expand(weights[0].shape[0], *x.shape)  # [M, N, in]
-        for k, (w, b) in enumerate(zip(weights, biases)):
-            x = torch.baddbmm(b, x, w)  # [M, N, out]
-            if k < len(scales):
-                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:]), scales[k]).relu_()
-            elif k < len(weights) - 1:  # a hidden layer without LayerNorm
-                x = x.relu_()
-        return x.squeeze(-1)
+        return self.after_first_layer(torch.baddbmm(biases[0], x, weights[0]), params)
+
+    def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
+                        members: torch.Tensor | None = None) -> torch.Tensor:
+        """Q of the selected members on each state with each of its n actions: obs [B, o], actions [B, n, a] -> [M, B, n]."""
+        batch_size, n, act_dim = actions.shape
+        if not self.factor_first_layer:
+            obs = obs.repeat_interleave(n, 0) if n > 1 else obs
+            return self(obs, actions.reshape(batch_size * n, act_dim), members).view(-1, batch_size, n)
+        params = self.member_params(members, False)
+        weights, biases = params[0], params[1]
+        m, obs_dim = weights[0].shape[0], obs.shape[-1]
+        per_state = torch.baddbmm(biases[0], obs.expand(m, *obs.shape), weights[0][:, :obs_dim])  # [M, B, h1]
+        per_action = torch.bmm(actions.reshape(1, batch_size * n, act_dim).expand(m, -1, -1),
+                               weights[0][:, obs_dim:])  # [M, B n, h1]
+        x = (per_action.view(m, batch_size, n, -1) + per_state.unsqueeze(2)).view(m, batch_size * n, -1)
+        return self.after_first_layer(x, params).view(m, batch_size, n)
 
 
 @dataclass
@@ -327,7 +368,8 @@ class Agent:
 def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
     actor = Actor(obs_dim, act_dim, args.actor_hidden, args.actor_layernorm).to(device)
     critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics,
-                                            args.critic_layernorm).to(device) for _ in range(2))
+                                            args.critic_layernorm, args.factor_first_layer).to(device)
+                             for _ in range(2))
     target_critic.load_state_dict(critic.state_dict())
     target_critic.requires_grad_(False)
     log_temperature = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
@@ -362,12 +404,10 @@ def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, 
     q_data [E, B]; next_actions [B, n, A] sampled at s' (n > 1 with max-target backup). No entropy in
     the target (protocol §5).
     """
-    batch_size, n, _ = next_actions.shape
     with torch.no_grad():
         members = random_members(args.num_critics, 2, q_data.device)
-        next_obs = batch["next_obs"].repeat_interleave(n, 0) if n > 1 else batch["next_obs"]
-        next_q = agent.target_critic(next_obs, next_actions.reshape(batch_size * n, -1), members)  # [2, B * n]
-        next_q = next_q.view(2, batch_size, n).min(0).values.max(-1).values  # [B]
+        next_q = agent.target_critic.forward_actions(batch["next_obs"], next_actions, members)  # [2, B, n]
+        next_q = next_q.min(0).values.max(-1).values  # [B]
         target = batch["rewards"] + args.gamma * (1.0 - batch["terminals"]) * next_q  # [B]
     return (q_data - target).pow(2).mean(1).sum()  # mean over the batch, summed over members
 
@@ -385,7 +425,7 @@ def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, 
     members = random_members(args.num_critics, 2, obs.device)
     uniform = torch.rand(batch_size, n, act_dim, device=obs.device) * 2 - 1
     actions = torch.cat([uniform, current[0], next_[0]], 1)  # [B, 3n, A]
-    q = agent.critic(obs.repeat_interleave(3 * n, 0), actions.reshape(-1, act_dim), members).view(2, batch_size, 3 * n)
+    q = agent.critic.forward_actions(obs, actions, members)  # [2, B, 3n]
     q_uniform, q_current, q_next = q.split(n, -1)  # each [2, B, n]
     lower_bound = batch["mc_returns"].view(1, batch_size, 1)  # V^mu(s) by the MC return-to-go of s
     bound_rate = torch.cat([q_current, q_next], -1).lt(lower_bound).float().mean()
@@ -700,10 +740,9 @@ def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs:
     """
     batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
     candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)  # [B, K+1, A]
-    flat_obs, flat_actions = obs.repeat_interleave(k + 1, 0), candidates.reshape(-1, act_dim)
     with torch.no_grad():
-        log_p = F.log_softmax(offline_critic(flat_obs, flat_actions).mean(0).view(batch_size, k + 1), -1)
-    log_q = F.log_softmax(critic(flat_obs, flat_actions).mean(0).view(batch_size, k + 1), -1)
+        log_p = F.log_softmax(offline_critic.forward_actions(obs, candidates).mean(0), -1)  # [B, K+1]
+    log_q = F.log_softmax(critic.forward_actions(obs, candidates).mean(0), -1)
     return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
 
 
@@ -955,8 +994,12 @@ def main(args: Args) -> Path:
     critic_shift = (offline_critic, fixed_actions) if args.critic_shift_alpha > 0 else None
     diagnostics = None if not args.diagnostics else CriticDiagnostics(args, run_dir, state, offline_critic, fixed_actions,
                                                                       device)
+    def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
+        """The action at online step `step` in obs (the env needs it on the host: one sync per step)."""
+        return agent.actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
+
     obs = env.reset(seed=episode_seed(args, state["episode"]))
-    last_log, updates_since_log, evaluated_at = state["step"], 0, -1
+    last_log, updates_since_log, evaluated_at, next_action = state["step"], 0, -1, None
     while state["step"] < args.online_steps:
         step = state["step"]
         if step % args.eval_every == 0 and evaluated_at != step:
@@ -964,13 +1007,17 @@ def main(args: Args) -> Path:
             evaluated_at = step
         if diagnostics:
             diagnostics.snapshot(agent, step)
-        action = agent.actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
+        action = behaviour_action(step, obs) if next_action is None else next_action
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # time-limit ends are not terminal: they are bootstrapped
         # (the mc_returns column stays 0: WSRL's online losses have no Cal-QL term)
         online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
         obs = next_obs
         state["step"] = step = step + 1
+        # --act-before-update: the next action from the policy before this step's update; its host sync then
+        # waits for the actor alone, and on a GPU the next env step runs while the update computes
+        next_action = (behaviour_action(step, obs) if args.act_before_update and step < args.online_steps
+                       and not (terminated or truncated) else None)
         if step > args.warmup_steps:  # one batch, utd critic steps, one actor step
             batch = mixed_batch(online_buffer, offline_buffer, args.online_batch_size, args.offline_ratio)
             q_before = diagnostics.before(agent, batch) if diagnostics else None  # volatility across the utd critic steps

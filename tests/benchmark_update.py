@@ -1,17 +1,22 @@
 """Time the update step of an algorithm file on random data (not collected by pytest).
 
-  python tests/benchmark_update.py                 # cql.py: kitchen paper config, CORL's CQL config, PointMaze
-  python tests/benchmark_update.py --algo anchor --compile --device cuda
+  python tests/benchmark_update.py                 # cql.py: kitchen and antmaze paper configs, CORL's CQL config, PointMaze
+  python tests/benchmark_update.py --algo anchor --modes eager,default,reduce-overhead --device cuda
+  python tests/benchmark_update.py --only corl --compile --factor-first-layer   # with and without the factored layer
   python tests/benchmark_update.py --project       # projected wall time of each domain's full online phase
   python tests/benchmark_update.py --eval kitchen-mixed --episodes 6 --eval-envs 2   # evaluation, 1 vs N workers
+  python tests/benchmark_update.py --acting kitchen-mixed --device cuda   # online step with --act-before-update or not
 
 Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
-matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process.
+matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process (counted
+per (state, action) pair also with --factor-first-layer, which runs fewer). The update and acting timings
+take the CQL family's update_step(agent, batch, alpha, args): cql, anchor, calql, porl.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import importlib
 import os
@@ -57,6 +62,14 @@ def matmul_shapes(args, obs_dim: int, act_dim: int, alpha: float) -> list[tuple[
     return shapes
 
 
+def online_extras(module, agent, device) -> tuple:
+    """What the file's online update takes after (agent, batch, alpha_on, args): anchor.py's pi_off and KL weight
+    (a copy of the actor and beta 1: the KL term's cost is the same at any beta_t > 0)."""
+    if module.ALGO == "anchor":
+        return copy.deepcopy(agent.actor).requires_grad_(False), torch.ones((), device=device)
+    return ()
+
+
 def plain_matmul_seconds(shapes, device, reps: int) -> float:
     tensors = [(torch.randn(m, r, i, device=device), torch.randn(m, i, o, device=device)) for m, r, i, o in shapes]
     for _ in range(2):
@@ -76,10 +89,15 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, compile_: bool, label: str,
+def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, mode: str, label: str,
               quiet: bool = False) -> float:
-    """Seconds per update (the best of ROUNDS windows); prints the rates unless quiet."""
+    """Seconds per online update (alpha_on; anchor.py's with its KL term, whose pi_off passes the GFLOP count
+    leaves out), the best of ROUNDS windows, in mode "eager" or a torch.compile mode as the algorithm file runs
+    it (--compile --compile-mode MODE: capturable Adam for CUDA graphs); prints the rates unless quiet."""
     torch.manual_seed(0)
+    compile_ = mode != "eager"
+    if compile_:
+        args = dataclasses.replace(args, compile=True, compile_mode=mode)
     agent = module.make_agent(args, obs_dim, act_dim, device)
     size = 100_000
     buffer = module.ReplayBuffer(size, obs_dim, act_dim, device)
@@ -87,10 +105,10 @@ def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, 
         column.uniform_(-1, 1)
     buffer.columns["terminals"].zero_()
     buffer.size = size
-    update = torch.compile(module.update_step) if compile_ else module.update_step
-    alpha = args.alpha_off
+    update = torch.compile(module.update_step, mode=mode) if compile_ else module.update_step
+    alpha, extras = args.alpha_on, online_extras(module, agent, device)
     for _ in range(3):  # warm-up (and compilation)
-        update(agent, buffer.sample(args.batch_size), alpha, args)
+        update(agent, buffer.sample(args.batch_size), alpha, args, *extras)
     shapes = matmul_shapes(args, obs_dim, act_dim, alpha)
     flops = sum(2 * m * r * i * o for m, r, i, o in shapes)
     # Interleave the two timings and keep the best of each: the machine's speed drifts over seconds.
@@ -99,13 +117,13 @@ def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, 
         sync(device)
         count, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds / ROUNDS or count < 2:
-            update(agent, buffer.sample(args.batch_size), alpha, args)
+            update(agent, buffer.sample(args.batch_size), alpha, args, *extras)
             count += 1
         sync(device)
         per_update = min(per_update, (time.perf_counter() - t0) / count)
         plain = min(plain, plain_matmul_seconds(shapes, device, reps=max(2, count // 2)))
     if not quiet:
-        print(f"{label:44s} {1 / per_update:8.1f} updates/s  {flops / per_update / 1e9:7.1f} GFLOP/s  "
+        print(f"{label:56s} {1 / per_update:8.1f} updates/s  {flops / per_update / 1e9:7.1f} GFLOP/s  "
               f"plain bmm {flops / plain / 1e9:7.1f} GFLOP/s  fraction {plain / per_update:.2f}", flush=True)
     return per_update
 
@@ -148,17 +166,67 @@ def time_evaluation(module, task_name: str, episodes: int, eval_envs: int) -> No
     assert results[1] == results[eval_envs], results
 
 
+def time_acting(module, task_name: str, device, steps: int, mode: str) -> None:
+    """Seconds per online step (act, env step, update) at the task's preset, in the default order (the action
+    after the previous update) and with --act-before-update (the env step first, while the device still runs
+    the previous update). The env step is a busy wait of the task's measured env-step time, so the device's
+    work and its overlap are what differ; the acting sync is timed alone too."""
+    import data
+
+    args, task = module.preset(task_name), data.get_task(task_name)
+    obs_dim, act_dim = data.observation_dim(task, "minari"), task.action_dim
+    env_s = env_step_seconds(task_name)
+    if mode != "eager":
+        args = dataclasses.replace(args, compile=True, compile_mode=mode)
+    torch.manual_seed(0)
+    agent = module.make_agent(args, obs_dim, act_dim, device)
+    buffer = module.ReplayBuffer(100_000, obs_dim, act_dim, device)
+    for column in buffer.columns.values():
+        column.uniform_(-1, 1)
+    buffer.columns["terminals"].zero_()
+    buffer.size = 100_000
+    update = torch.compile(module.update_step, mode=mode) if mode != "eager" else module.update_step
+    alpha, extras = args.alpha_on, online_extras(module, agent, device)
+    obs = torch.randn(1, obs_dim).numpy()
+
+    def act():
+        return agent.actor.act(torch.as_tensor(obs, device=device), deterministic=False)[0].cpu().numpy()
+
+    def env_step():
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < env_s:
+            pass
+
+    def learn():
+        update(agent, buffer.sample(args.batch_size), alpha, args, *extras)
+
+    orders = {"act, env, update": (act, env_step, learn), "env, act, update (--act-before-update)": (env_step, act, learn),
+              "act alone (idle device)": (act,), "update alone (synced)": (learn, lambda: sync(device))}
+    print(f"{module.ALGO}.py online step at the {task_name} preset on {device} ({mode}), env step {env_s * 1e3:.2f} ms:")
+    for name, parts in orders.items():
+        for _ in range(5):  # warm-up (and compilation)
+            for part in parts:
+                part()
+        sync(device)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            for part in parts:
+                part()
+        sync(device)
+        print(f"  {name:40s} {(time.perf_counter() - t0) / steps * 1e3:8.2f} ms per step", flush=True)
+
+
 PROJECT_TASKS = {"pointmaze": "pointmaze-medium", "antmaze": "antmaze-large-diverse", "kitchen": "kitchen-mixed",
                  "adroit": "pen-binary"}
 
 
-def project(module, device, seconds: float, compile_: bool, eval_envs: int) -> None:
+def project(module, device, seconds: float, mode: str, eval_envs: int) -> None:
     """Per domain: env steps x env-step cost + updates x update cost + evaluations x episodes x horizon x
     env-step cost / eval_envs, at the algorithm file's preset for that domain's task."""
     import data
 
     print(f"projected online phase of {module.ALGO}.py at each domain's preset on {device}"
-          f"{' (compiled)' if compile_ else ''}, evaluation on {eval_envs} worker(s); evaluation episodes "
+          f"{'' if mode == 'eager' else f' (compiled, {mode})'}, evaluation on {eval_envs} worker(s); evaluation episodes "
           "counted at full length (an upper bound)")
     print(f"{'task':24s} {'env step':>9s} {'update':>9s} {'online steps':>13s} {'updates':>9s} {'eval steps':>11s}"
           f" {'env':>7s} {'updates':>8s} {'eval':>7s} {'total':>8s}")
@@ -167,7 +235,7 @@ def project(module, device, seconds: float, compile_: bool, eval_envs: int) -> N
         task = data.get_task(task_name)
         obs_dim = data.observation_dim(task, "minari")
         step_s = env_step_seconds(task_name)
-        update_s = benchmark(module, dataclasses.replace(args), obs_dim, task.action_dim, device, seconds, compile_,
+        update_s = benchmark(module, dataclasses.replace(args), obs_dim, task.action_dim, device, seconds, mode,
                              task_name, quiet=True)
         warmup = getattr(args, "warmup_steps", 0)
         updates = args.utd * max(args.online_steps - warmup, 0)
@@ -188,37 +256,56 @@ def main() -> None:
     p.add_argument("--algo", default="cql")
     p.add_argument("--device", default="cpu")
     p.add_argument("--seconds", type=float, default=20.0, help="timing window per configuration")
-    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd update step")
-    p.add_argument("--only", choices=["kitchen", "corl", "pointmaze"], default=None)
+    p.add_argument("--modes", default="eager",
+                   help="comma-separated: eager and torch.compile modes (default, reduce-overhead, max-autotune)")
+    p.add_argument("--compile", action="store_true", help="shorthand for --modes eager,default")
+    p.add_argument("--factor-first-layer", action="store_true", help="also time each config with --factor-first-layer")
+    p.add_argument("--only", default=None, help="comma-separated configs: kitchen, antmaze, corl, pointmaze")
     p.add_argument("--project", action="store_true", help="project each domain's full online phase instead")
     p.add_argument("--eval-envs", type=int, default=1, help="with --project or --eval: evaluation workers")
     p.add_argument("--eval", default=None, metavar="TASK", help="time one evaluation on TASK instead")
     p.add_argument("--episodes", type=int, default=20, help="with --eval: episodes")
+    p.add_argument("--acting", default=None, metavar="TASK", help="time an online step's order on TASK instead")
+    p.add_argument("--steps", type=int, default=200, help="with --acting: online steps per order")
     a = p.parse_args()
+    modes = ["eager", "default"] if a.compile else a.modes.split(",")
+    unknown = set(modes) - {"eager", "default", "reduce-overhead", "max-autotune"}
+    if unknown:
+        p.error(f"unknown mode(s) {sorted(unknown)}: use eager, default, reduce-overhead or max-autotune")
     module = importlib.import_module(a.algo)
     device = torch.device(a.device)
     if a.eval:
         time_evaluation(module, a.eval, a.episodes, max(2, a.eval_envs))
         return
+    if a.acting:
+        time_acting(module, a.acting, device, a.steps, modes[-1])
+        return
     if a.project:
-        project(module, device, a.seconds, a.compile, a.eval_envs)
+        project(module, device, a.seconds, modes[-1], a.eval_envs)
         return
     print(f"{a.algo}.py update step on {device} ({torch.get_num_threads()} threads, OMP_WAIT_POLICY "
           f"{os.environ['OMP_WAIT_POLICY']}, torch {torch.__version__})")
     configs = {
         # the kitchen paper config: 10 critics 3x512, actor 3x512, batch 512, 10 + 10 + 10 CQL actions
         "kitchen": (module.preset("kitchen-mixed"), 59, 9),
+        # the antmaze paper config (Table C.1): 10 critics 4x256, actor 2x256, batch 512, max-target backup
+        "antmaze": (module.preset("antmaze-large-diverse"), 31, 8),
         # CORL's CQL (algorithms/offline/cql.py) on kitchen's shapes: 2 critics 3x256, actor 3x256, batch 256, 10+10+10
         "corl": (dataclasses.replace(module.preset("kitchen-mixed"), num_critics=2, critic_hidden=(256, 256, 256),
                                      actor_hidden=(256, 256, 256), batch_size=256), 59, 9),
         "pointmaze": (module.preset("pointmaze-medium"), 6, 2),
     }
-    for name, (args, obs_dim, act_dim) in configs.items():
-        if a.only and name != a.only:
-            continue
-        for compile_ in ([False, True] if a.compile else [False]):
-            label = f"{name} ({args.num_critics}x{list(args.critic_hidden)}, batch {args.batch_size})" + (" compiled" if compile_ else "")
-            benchmark(module, dataclasses.replace(args), obs_dim, act_dim, device, a.seconds, compile_, label)
+    only = a.only.split(",") if a.only else list(configs)
+    if set(only) - set(configs):
+        p.error(f"unknown config(s) {sorted(set(only) - set(configs))}: choose from {', '.join(configs)}")
+    for name in only:
+        args, obs_dim, act_dim = configs[name]
+        for factored in ([False, True] if a.factor_first_layer else [False]):
+            for mode in modes:
+                label = (f"{name} ({args.num_critics}x{list(args.critic_hidden)}, batch {args.batch_size})"
+                         f"{' factored' if factored else ''}{'' if mode == 'eager' else ' ' + mode}")
+                benchmark(module, dataclasses.replace(args, factor_first_layer=factored), obs_dim, act_dim, device,
+                          a.seconds, mode, label)
 
 
 if __name__ == "__main__":

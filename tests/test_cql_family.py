@@ -91,15 +91,17 @@ def assert_same_tensors(a, b, where=""):
         assert a == b, where
 
 
-@pytest.mark.parametrize("algo,kill_phase", [("cql", "offline")] + [(algo, "online") for algo in ALGO_FILES])
-def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, kill_phase):
+@pytest.mark.parametrize("algo,kill_phase,flags", [("cql", "offline", ()), ("sac", "online", ("--act-before-update",))]
+                         + [(algo, "online", ()) for algo in ALGO_FILES])
+def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, kill_phase, flags):
     """Killed and resumed, a run writes the uninterrupted run's evals.csv and ends with its weights, bit for bit
-    (at these sizes every evaluation is success 0, so evals.csv alone cannot see a diverged run)."""
+    (at these sizes every evaluation is success 0, so evals.csv alone cannot see a diverged run). With
+    --act-before-update no picked action is pending at a checkpoint (they are written at episode ends)."""
     env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
     full = tmp_path / "full"
-    subprocess.run(_cli(algo, full), env=env, check=True, capture_output=True, timeout=300)
+    subprocess.run(_cli(algo, full, *flags), env=env, check=True, capture_output=True, timeout=300)
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(_cli(algo, killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(_cli(algo, killed, *flags), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoint = killed / "checkpoint.pt"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -260,11 +262,9 @@ class FakeCritic:
 
     num_critics = 2
 
-    def __call__(self, obs, action, members=None, detach_params=False):
-        n_total = obs.shape[0]
-        q = torch.full((self.num_critics if members is None else len(members), n_total), -100.0)
-        per_state = 3 * self.n
-        q.view(q.shape[0], -1, per_state)[..., : self.n] = 0.0
+    def forward_actions(self, obs, actions, members=None):  # obs [B, o], actions [B, 3n, A] -> [M, B, 3n]
+        q = torch.full((self.num_critics if members is None else len(members), *actions.shape[:2]), -100.0)
+        q[..., : self.n] = 0.0
         return q
 
 

@@ -1,5 +1,7 @@
-"""Throughput features that must keep the numbers: parallel evaluation, the sync-free finiteness check."""
+"""Throughput features: parallel evaluation and the sync-free finiteness check keep the numbers; the factored
+first layer keeps them up to float rounding."""
 
+import copy
 import dataclasses
 import importlib
 
@@ -10,6 +12,7 @@ import torch
 import cql
 import data
 from conftest import ALGO_FILES, tiny_args
+from test_cql import toy_batch
 
 
 class ToGoal:
@@ -99,3 +102,98 @@ def test_compile_mode_reaches_torch_compile_and_capturable_adam_only_for_cuda_gr
     args = dataclasses.replace(tiny_args(cql, tmp_path, "d"), compile=True, compile_mode="reduce-overhead")
     agent = cql.make_agent(args, 6, 2, torch.device("cpu"))
     assert not agent.critic_optimizer.defaults["capturable"]  # on the CPU no graph is captured
+
+
+@pytest.mark.parametrize("layernorm", [True, False])
+def test_factored_first_layer_is_the_per_pair_critic(layernorm):
+    """--factor-first-layer: obs @ W_obs once per state, broadcast over its actions, is the critic on every
+    (state, action) pair, in values and in every parameter's gradient, for all members and for a subset."""
+    torch.manual_seed(0)
+    critic = cql.CriticEnsemble(6 + 2, (16, 16), 3, layernorm)
+    obs, actions = torch.randn(5, 6), torch.rand(5, 4, 2) * 2 - 1
+    for members in (None, torch.tensor([2, 0])):
+        per_pair = torch.stack([critic(obs, actions[:, j], members) for j in range(4)], -1)  # [M, 5, 4]
+        expected = torch.autograd.grad(per_pair.square().sum(), list(critic.parameters()))
+        for factored in (False, True):
+            critic.factor_first_layer = factored
+            q = critic.forward_actions(obs, actions, members)
+            critic.factor_first_layer = False
+            assert q.shape == per_pair.shape
+            assert torch.allclose(q, per_pair, atol=1e-6), (factored, (q - per_pair).abs().max())
+            grads = torch.autograd.grad(q.square().sum(), list(critic.parameters()))
+            for g, e in zip(grads, expected):
+                assert torch.allclose(g, e, rtol=1e-5, atol=1e-5), (factored, (g - e).abs().max())
+
+
+@pytest.mark.parametrize("algo", ["cql", "anchor", "calql", "porl", "sac"])
+def test_factored_first_layer_gives_the_same_update(algo):
+    """One update step (CQL term, max-target backup and, where the file has it, the critic-shift penalty) with
+    and without --factor-first-layer: the same losses and weights, up to float rounding."""
+    module = importlib.import_module(algo)
+    fields = {f.name for f in dataclasses.fields(module.Args)}
+    extra = {k: v for k, v in dict(max_target_backup=True, cql_n_actions=3, critic_shift_alpha=1.0).items() if k in fields}
+    batch = toy_batch()
+    if algo == "calql":
+        batch["mc_returns"] = torch.zeros(len(batch["rewards"]))
+    results = {}
+    for factored in (False, True):
+        args = dataclasses.replace(module.preset("pointmaze-umaze"), num_critics=3, critic_hidden=(16, 16),
+                                   actor_hidden=(16, 16), factor_first_layer=factored, **extra)
+        torch.manual_seed(0)
+        agent = module.make_agent(args, 3, 2, torch.device("cpu"))
+        assert agent.critic.factor_first_layer is factored and agent.target_critic.factor_first_layer is factored
+        shift = None
+        if "critic_shift_alpha" in fields:
+            shift = (copy.deepcopy(agent.critic).requires_grad_(False), module.fixed_shift_actions(4, 2, 0, torch.device("cpu")))
+            with torch.no_grad():
+                for p in shift[0].parameters():
+                    p.mul_(1.1)  # a Q_off that differs from Q, so the penalty has a gradient
+        if shift:
+            losses = module.update_step(agent, batch, args.alpha_off, args, critic_shift=shift)
+        else:  # sac.py: no CQL term, no penalty
+            losses = module.update_step(agent, batch, args)
+        results[factored] = losses, [p.detach().clone() for m in (agent.actor, agent.critic) for p in m.parameters()]
+    (plain, plain_params), (factored, factored_params) = results[False], results[True]
+    assert any(v.abs() > 0 for k, v in plain.items() if "cql" in k or "shift" in k or k == "losses/critic_td")
+    for name in plain:
+        assert torch.allclose(plain[name], factored[name], rtol=1e-5, atol=1e-6), (name, plain[name], factored[name])
+    bound = 2 * 3e-4 + 1e-6  # Adam's first step: where a gradient is ~0, rounding may flip its sign
+    assert all((a - b).abs().max() <= bound for a, b in zip(plain_params, factored_params))
+
+
+@pytest.mark.parametrize("algo", ALGO_FILES)
+def test_act_before_update_picks_each_action_before_the_previous_update(pointmaze_data, tmp_path, monkeypatch, algo):
+    """Without the flag a step acts after the previous step's update (act, env, update); with it the next action
+    is picked between the env step and its update (env, act, update), one action per env step either way."""
+    module = importlib.import_module(algo)
+    events = []
+    monkeypatch.setattr(module, "evaluate", lambda *a, **k: (0.0, 0.0))  # only the training env's steps
+    real_step, real_update = data.TaskEnv.step, module.FiniteGuard.update
+    monkeypatch.setattr(data.TaskEnv, "step", lambda self, action: events.append("env") or real_step(self, action))
+    monkeypatch.setattr(module.FiniteGuard, "update",
+                        lambda self, *a: (events.append("update") if events else None) or real_update(self, *a))
+    for name in ("Actor", "GaussianActor"):  # iql.py acts with its Gaussian actor
+        if hasattr(module, name):
+            real_act = getattr(module, name).act
+
+            def act(self, obs, deterministic, real_act=real_act):
+                events.append("act")
+                return real_act(self, obs, deterministic)
+
+            monkeypatch.setattr(getattr(module, name), "act", act)
+    # calql.py's buffer takes whole episodes (300 steps here) and updates only once it holds one
+    extra = {"wsrl": dict(online_batch_size=64), "porl": dict(presample_steps=50),
+             "calql": dict(online_steps=400)}.get(algo, {})
+    orders = {}
+    for flag in (False, True):
+        events.clear()
+        args = tiny_args(module, tmp_path, f"flag{flag}", act_before_update=flag, **extra)
+        module.main(args)
+        collapsed = [e for k, e in enumerate(events) if e != "update" or events[k - 1] != "update"]
+        orders[flag] = " ".join(collapsed)
+    assert orders[False].count("env") == orders[True].count("env") == args.online_steps
+    behaviour_acts = args.online_steps - (args.warmup_steps if algo == "sac" else 0)  # sac.py's warm-up: uniform
+    assert orders[False].count("act") == orders[True].count("act") == behaviour_acts
+    updating = {flag: order[order.index("update"):] for flag, order in orders.items()}  # after the warm-up
+    assert "env act" not in updating[False] and updating[False].count("act env update") > 60
+    assert "act env" not in updating[True].replace("update act env", "") and updating[True].count("env act update") > 60
