@@ -996,6 +996,7 @@ def main(args: Args) -> Path:
     offline_actor.load_state_dict(torch.load(args.load_offline or run_dir / "offline.pt", map_location=device,
                                              weights_only=False)["agent"]["actor"])
     kl_weight = torch.as_tensor(state.get("kl_weight", kl_weight_schedule(state["step"], args)), device=device)
+
     def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
         """The action at online step `step` in obs (the env needs it on the host: one sync per step)."""
         return agent.actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()

@@ -935,6 +935,7 @@ def main(args: Args) -> Path:
     critic_shift = (offline_critic, fixed_actions) if args.critic_shift_alpha > 0 else None
     diagnostics = None if not args.diagnostics else CriticDiagnostics(args, run_dir, state, offline_critic, fixed_actions,
                                                                       device)
+
     def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
         """The action at online step `step` in obs (the env needs it on the host: one sync per step)."""
         return agent.actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()

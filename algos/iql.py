@@ -942,6 +942,7 @@ def main(args: Args) -> Path:
         offline_critic = frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device)
         diagnostics = CriticDiagnostics(args, run_dir, state, offline_critic, fixed_shift_actions(10, act_dim, args.seed, device),
                                         device)
+
     def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
         """The action at online step `step` in obs (the env needs it on the host: one sync per step)."""
         return agent.actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()

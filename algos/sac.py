@@ -802,6 +802,7 @@ def main(args: Args) -> Path:
 
     # online phase: warm-up of uniform random actions, then UTD updates
     diagnostics = CriticDiagnostics(args, run_dir, state, None, None, device) if args.diagnostics else None  # no Q_off
+
     def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
         """The action at online step `step` in obs (the env needs it on the host: one sync per step)."""
         if step < args.warmup_steps:  # drawn from torch's generator, so that a resumed run draws the same
