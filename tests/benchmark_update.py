@@ -70,6 +70,28 @@ def online_extras(module, agent, device) -> tuple:
     return ()
 
 
+def online_update(module, args, obs_dim: int, act_dim: int, device, mode: str):
+    """A fresh agent at args and a function running one online update of it (alpha_on, and anchor.py's KL
+    term) on a batch of a 100K-transition buffer of uniform noise, eager or compiled as the file runs it
+    (--compile --compile-mode MODE: capturable Adam for CUDA graphs)."""
+    if mode != "eager":
+        args = dataclasses.replace(args, compile=True, compile_mode=mode)
+    torch.manual_seed(0)
+    agent = module.make_agent(args, obs_dim, act_dim, device)
+    buffer = module.ReplayBuffer(100_000, obs_dim, act_dim, device)
+    for column in buffer.columns.values():
+        column.uniform_(-1, 1)
+    buffer.columns["terminals"].zero_()
+    buffer.size = 100_000
+    update = torch.compile(module.update_step, mode=mode) if mode != "eager" else module.update_step
+    extras = online_extras(module, agent, device)
+
+    def learn():
+        update(agent, buffer.sample(args.batch_size), args.alpha_on, args, *extras)
+
+    return agent, learn
+
+
 def plain_matmul_seconds(shapes, device, reps: int) -> float:
     tensors = [(torch.randn(m, r, i, device=device), torch.randn(m, i, o, device=device)) for m, r, i, o in shapes]
     for _ in range(2):
@@ -91,25 +113,12 @@ def sync(device):
 
 def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, mode: str, label: str,
               quiet: bool = False) -> float:
-    """Seconds per online update (alpha_on; anchor.py's with its KL term, whose pi_off passes the GFLOP count
-    leaves out), the best of ROUNDS windows, in mode "eager" or a torch.compile mode as the algorithm file runs
-    it (--compile --compile-mode MODE: capturable Adam for CUDA graphs); prints the rates unless quiet."""
-    torch.manual_seed(0)
-    compile_ = mode != "eager"
-    if compile_:
-        args = dataclasses.replace(args, compile=True, compile_mode=mode)
-    agent = module.make_agent(args, obs_dim, act_dim, device)
-    size = 100_000
-    buffer = module.ReplayBuffer(size, obs_dim, act_dim, device)
-    for name, column in buffer.columns.items():
-        column.uniform_(-1, 1)
-    buffer.columns["terminals"].zero_()
-    buffer.size = size
-    update = torch.compile(module.update_step, mode=mode) if compile_ else module.update_step
-    alpha, extras = args.alpha_on, online_extras(module, agent, device)
+    """Seconds per online update (online_update; the GFLOP count leaves out anchor.py's pi_off passes), the best
+    of ROUNDS windows, in mode "eager" or a torch.compile mode; prints the rates unless quiet."""
+    _, learn = online_update(module, args, obs_dim, act_dim, device, mode)
     for _ in range(3):  # warm-up (and compilation)
-        update(agent, buffer.sample(args.batch_size), alpha, args, *extras)
-    shapes = matmul_shapes(args, obs_dim, act_dim, alpha)
+        learn()
+    shapes = matmul_shapes(args, obs_dim, act_dim, args.alpha_on)
     flops = sum(2 * m * r * i * o for m, r, i, o in shapes)
     # Interleave the two timings and keep the best of each: the machine's speed drifts over seconds.
     per_update, plain = float("inf"), float("inf")
@@ -117,7 +126,7 @@ def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, 
         sync(device)
         count, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds / ROUNDS or count < 2:
-            update(agent, buffer.sample(args.batch_size), alpha, args, *extras)
+            learn()
             count += 1
         sync(device)
         per_update = min(per_update, (time.perf_counter() - t0) / count)
@@ -176,17 +185,7 @@ def time_acting(module, task_name: str, device, steps: int, mode: str) -> None:
     args, task = module.preset(task_name), data.get_task(task_name)
     obs_dim, act_dim = data.observation_dim(task, "minari"), task.action_dim
     env_s = env_step_seconds(task_name)
-    if mode != "eager":
-        args = dataclasses.replace(args, compile=True, compile_mode=mode)
-    torch.manual_seed(0)
-    agent = module.make_agent(args, obs_dim, act_dim, device)
-    buffer = module.ReplayBuffer(100_000, obs_dim, act_dim, device)
-    for column in buffer.columns.values():
-        column.uniform_(-1, 1)
-    buffer.columns["terminals"].zero_()
-    buffer.size = 100_000
-    update = torch.compile(module.update_step, mode=mode) if mode != "eager" else module.update_step
-    alpha, extras = args.alpha_on, online_extras(module, agent, device)
+    agent, learn = online_update(module, args, obs_dim, act_dim, device, mode)
     obs = torch.randn(1, obs_dim).numpy()
 
     def act():
@@ -196,9 +195,6 @@ def time_acting(module, task_name: str, device, steps: int, mode: str) -> None:
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < env_s:
             pass
-
-    def learn():
-        update(agent, buffer.sample(args.batch_size), alpha, args, *extras)
 
     orders = {"act, env, update": (act, env_step, learn), "env, act, update (--act-before-update)": (env_step, act, learn),
               "act alone (idle device)": (act,), "update alone (synced)": (learn, lambda: sync(device))}
