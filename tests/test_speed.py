@@ -197,3 +197,26 @@ def test_act_before_update_picks_each_action_before_the_previous_update(pointmaz
     updating = {flag: order[order.index("update"):] for flag, order in orders.items()}  # after the warm-up
     assert "env act" not in updating[False] and updating[False].count("act env update") > 60
     assert "act env" not in updating[True].replace("update act env", "") and updating[True].count("env act update") > 60
+
+
+def test_the_prepared_gpu_check_runs_every_part_at_toy_sizes(tmp_path):
+    """tests/gpu_check.sh is run on a GPU machine only when a session is lent one: --smoke keeps it working."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHON": sys.executable}
+    done = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(out), "--smoke"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    log = (out / "gpu_check.txt").read_text()
+    assert done.returncode == 0 and "(exit" not in log, log[-3000:]
+    titles = [line for line in log.splitlines() if line.startswith("## ")]
+    assert len(titles) == 6, titles  # five parts, the PointMaze one in two steps (dataset, run)
+    assert log.count("ms per step") == 4 and log.count("plain bmm") == 4  # two orders, two alone; four update rows
+    assert (out / "anchor_pointmaze_evals.csv").read_text().startswith("phase,step")
+    bad = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(tmp_path / "bad"), "--smoke", "nope"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unknown part 'nope'" in bad.stdout
