@@ -5,24 +5,27 @@
 #   bash tests/gpu_check.sh OUT_DIR --smoke [PART ...]   # the same parts at toy sizes on the CPU
 #
 # Parts, in the default order (worst case, each part's own time limit):
-#   acting         anchor.py's online step at the kitchen preset: act after or before the update (60 s)
-#   factored       cql.py's kitchen-config update with and without --factor-first-layer, eager (60 s)
-#   pointmaze-run  anchor.py on PointMaze U-maze: 2K offline updates, 20K online steps, timed (240 s)
-#   cql-updates    cql.py's update at the kitchen and antmaze paper configs: eager, compiled, CUDA graph (300 s)
-#   anchor-updates anchor.py's update, the same configs and modes (300 s)
+#   acting         anchor.py's online step at the kitchen preset: act after or before the update (45 s)
+#   factored       cql.py's kitchen-config update with and without --factor-first-layer, eager (45 s)
+#   pointmaze-run  anchor.py on PointMaze U-maze: 2K offline updates, 20K online steps, timed (30 + 180 s)
+#   cql-updates    cql.py's update at the kitchen and antmaze paper configs: eager, compiled, CUDA graph (240 s)
+#   anchor-updates anchor.py's update, the same configs and modes (240 s)
+#   graph-run      anchor.py on PointMaze with --compile --compile-mode reduce-overhead --act-before-update:
+#                  the CUDA-graph path end to end, 1K offline updates + 5K online steps (200 s)
 # Each part appends to OUT_DIR/gpu_check.txt as it finishes, so a call cut short keeps what it measured.
 # The GPU machine lacks gymnasium, gymnasium-robotics, mujoco, minari and tyro: `bash tests/gpu_wheels.sh`
-# here saves them to .whl/ (48 MB), and the device call carries .whl, e.g. (about 6 minutes worst case)
+# here saves them to .whl/ (48 MB), and the device call carries .whl, e.g. (9 minutes at the worst)
 #   python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl &&
-#   PYTHONPATH=/tmp/site bash tests/gpu_check.sh $OUT acting factored pointmaze-run
-# and a second call the two *-updates parts (compile times there unknown: each part stops at its limit).
+#   PYTHONPATH=/tmp/site bash tests/gpu_check.sh $OUT acting factored pointmaze-run cql-updates
+# then, device time allowing, `anchor-updates graph-run` (8 minutes at the worst). The limits add up to
+# more than a session's 15 device minutes; compile times there are unknown, and a part stops at its limit.
 # Checked here: the wheel set and --smoke in a Python 3.12 venv holding only the image's packages.
 set -u
 out=${1:?usage: bash tests/gpu_check.sh OUT_DIR [--smoke] [PART ...]}
 shift
 smoke=
 if [ "${1:-}" = "--smoke" ]; then smoke=1; shift; fi
-parts=${*:-acting factored pointmaze-run cql-updates anchor-updates}
+parts=${*:-acting factored pointmaze-run cql-updates anchor-updates graph-run}
 mkdir -p "$out"
 log="$out/gpu_check.txt"
 py=${PYTHON:-python3}
@@ -32,9 +35,10 @@ export MINARI_DATASETS_PATH="$work/minari" PYTHONUNBUFFERED=1
 
 if [ -n "$smoke" ]; then
   device=cpu seconds=1 steps=20 online=300 offline=100 modes=eager configs=pointmaze kitchen=pointmaze acting=pointmaze-umaze
+  graph_flags=  # compiling takes minutes on a CPU, and captures no graph there
 else
   device=cuda seconds=4 steps=300 online=20000 offline=2000 modes=eager,default,reduce-overhead configs=kitchen,antmaze
-  kitchen=kitchen acting=kitchen-mixed
+  kitchen=kitchen acting=kitchen-mixed graph_flags="--compile --compile-mode reduce-overhead"
 fi
 
 run_part() {  # run_part LIMIT_SECONDS TITLE COMMAND...
@@ -58,19 +62,26 @@ run_part() {  # run_part LIMIT_SECONDS TITLE COMMAND...
 bench="$py tests/benchmark_update.py --device $device --seconds $seconds"
 for part in $parts; do
   case $part in
-    acting) run_part 60 "anchor.py online step order: does acting wait for the update?" \
+    acting) run_part 45 "anchor.py online step order: does acting wait for the update?" \
               $bench --algo anchor --acting $acting --steps $steps ;;
-    factored) run_part 60 "cql.py update, --factor-first-layer or not" \
+    factored) run_part 45 "cql.py update, --factor-first-layer or not" \
                 $bench --algo cql --only $kitchen --modes eager --factor-first-layer ;;
     pointmaze-run)
       run_part 30 "PointMaze U-maze dataset" $py algos/make_dataset.py pointmaze-umaze
-      run_part 240 "anchor.py, PointMaze U-maze, $offline offline updates + $online online steps (eager)" \
+      run_part 180 "anchor.py, PointMaze U-maze, $offline offline updates + $online online steps (eager)" \
         $py algos/anchor.py --env pointmaze-umaze --device $device --offline-steps $offline --online-steps $online \
         --log-every 2000 --run-dir "$work/anchor-pointmaze"
       cp "$work/anchor-pointmaze/evals.csv" "$out/anchor_pointmaze_evals.csv" 2>/dev/null ;;
-    cql-updates) run_part 300 "cql.py update step" $bench --algo cql --only $configs --modes $modes ;;
-    anchor-updates) run_part 300 "anchor.py update step" $bench --algo anchor --only $configs --modes $modes ;;
-    *) echo "unknown part '$part': choose from acting factored pointmaze-run cql-updates anchor-updates" | tee -a "$log"
+    cql-updates) run_part 240 "cql.py update step" $bench --algo cql --only $configs --modes $modes ;;
+    anchor-updates) run_part 240 "anchor.py update step" $bench --algo anchor --only $configs --modes $modes ;;
+    graph-run)
+      [ -d "$MINARI_DATASETS_PATH/generated/pointmaze-umaze-v0" ] ||
+        run_part 30 "PointMaze U-maze dataset" $py algos/make_dataset.py pointmaze-umaze
+      # shellcheck disable=SC2086
+      run_part 200 "anchor.py, PointMaze U-maze, $graph_flags --act-before-update" $py algos/anchor.py \
+        --env pointmaze-umaze --device $device --offline-steps $((offline / 2)) --online-steps $((online / 4)) \
+        --warmup-steps $((online / 20)) --log-every 1000 $graph_flags --act-before-update --run-dir "$work/anchor-graph" ;;
+    *) echo "unknown part '$part': choose from acting factored pointmaze-run cql-updates anchor-updates graph-run" | tee -a "$log"
        exit 2 ;;
   esac
 done

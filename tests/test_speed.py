@@ -214,7 +214,7 @@ def test_the_prepared_gpu_check_runs_every_part_at_toy_sizes(tmp_path):
     log = (out / "gpu_check.txt").read_text()
     assert done.returncode == 0 and "(exit" not in log, log[-3000:]
     titles = [line for line in log.splitlines() if line.startswith("## ")]
-    assert len(titles) == 6, titles  # five parts, the PointMaze one in two steps (dataset, run)
+    assert len(titles) == 7, titles  # six parts, the first PointMaze one in two steps (dataset, run)
     assert log.count("ms per step") == 4 and log.count("plain bmm") == 4  # two orders, two alone; four update rows
     assert (out / "anchor_pointmaze_evals.csv").read_text().startswith("phase,step")
     bad = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(tmp_path / "bad"), "--smoke", "nope"],
