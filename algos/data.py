@@ -319,7 +319,6 @@ def episode_success(task_name: str, step_successes: list[float]) -> float:
     return float(max(step_successes))
 
 
-
 def default_eval_envs(episodes: int, threads: int) -> int:
     """--eval-envs 0 (auto): one evaluation worker per core the run's torch threads leave free, at most one per
     episode; 1 (sequential, in the run's process) when no core is free."""
@@ -420,6 +419,7 @@ def make_eval_env(task_name: str, layout: str, num_envs: int, start_cell=None, g
     if num_envs <= 1:
         return make_env(task_name, layout, train=False, start_cell=start_cell, goal_cell=goal_cell)
     return VectorEvalEnv(task_name, layout, num_envs, start_cell, goal_cell)
+
 
 # ---- offline data ----
 @dataclass
