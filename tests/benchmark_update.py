@@ -6,6 +6,7 @@
   python tests/benchmark_update.py --project       # projected wall time of each domain's full online phase
   python tests/benchmark_update.py --eval kitchen-mixed --episodes 6 --eval-envs 2   # evaluation, 1 vs N workers
   python tests/benchmark_update.py --acting kitchen-mixed --device cuda   # online step with --act-before-update or not
+  python tests/benchmark_update.py --layernorm --only corl,kitchen   # the update with LayerNorm / without, in turn
 
 Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
 matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process (counted
@@ -212,6 +213,30 @@ def time_acting(module, task_name: str, device, steps: int, mode: str) -> None:
         print(f"  {name:40s} {(time.perf_counter() - t0) / steps * 1e3:8.2f} ms per step", flush=True)
 
 
+def layernorm_ratio(module, args, obs_dim: int, act_dim: int, device, seconds: float, mode: str, label: str) -> None:
+    """Seconds per update with LayerNorm in critic and actor (the file's default) and without, timed in turn in
+    ROUNDS windows each (the best of each kept), and their ratio."""
+    without = dataclasses.replace(args, critic_layernorm=False, actor_layernorm=False)
+    torch._dynamo.config.recompile_limit = 64  # two agents' update steps compiled in one process
+    learns = {"with": online_update(module, args, obs_dim, act_dim, device, mode)[1],
+              "without": online_update(module, without, obs_dim, act_dim, device, mode)[1]}
+    for learn in learns.values():
+        for _ in range(3):  # warm-up (and compilation)
+            learn()
+    best = dict.fromkeys(learns, float("inf"))
+    for _ in range(ROUNDS):
+        for name, learn in learns.items():
+            sync(device)
+            count, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds / (2 * ROUNDS) or count < 2:
+                learn()
+                count += 1
+            sync(device)
+            best[name] = min(best[name], (time.perf_counter() - t0) / count)
+    print(f"{label:56s} with LayerNorm {best['with'] * 1e3:8.1f} ms  without {best['without'] * 1e3:8.1f} ms  "
+          f"ratio {best['with'] / best['without']:.2f}", flush=True)
+
+
 PROJECT_TASKS = {"pointmaze": "pointmaze-medium", "antmaze": "antmaze-large-diverse", "kitchen": "kitchen-mixed",
                  "adroit": "pen-binary"}
 
@@ -262,6 +287,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20, help="with --eval: episodes")
     p.add_argument("--acting", default=None, metavar="TASK", help="time an online step's order on TASK instead")
     p.add_argument("--steps", type=int, default=200, help="with --acting: online steps per order")
+    p.add_argument("--layernorm", action="store_true",
+                   help="time each config with LayerNorm and without, in turn, and print the ratio")
     a = p.parse_args()
     modes = ["eager", "default"] if a.compile else a.modes.split(",")
     unknown = set(modes) - {"eager", "default", "reduce-overhead", "max-autotune"}
@@ -298,7 +325,10 @@ def main() -> None:
         for mode in modes:
             label = (f"{name} ({args.num_critics}x{list(args.critic_hidden)}, batch {args.batch_size})"
                      f"{'' if mode == 'eager' else ' ' + mode}")
-            benchmark(module, args, obs_dim, act_dim, device, a.seconds, mode, label)
+            if a.layernorm:
+                layernorm_ratio(module, args, obs_dim, act_dim, device, a.seconds, mode, label)
+            else:
+                benchmark(module, args, obs_dim, act_dim, device, a.seconds, mode, label)
 
 
 if __name__ == "__main__":
