@@ -693,9 +693,6 @@ def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
             "std_parameterization": args.std_parameterization}
 
 
-# what a checkpoint written before an entry existed had: LayerNorm was always on
-ARCHITECTURE_DEFAULTS = {"critic_layernorm": True, "actor_layernorm": True, "std_parameterization": "exp"}
-
 
 def agent_state(agent: Agent) -> dict:
     state = {k: m.state_dict() for k, m in agent.modules().items()}
@@ -743,7 +740,7 @@ def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
 
 def check_architecture(checkpoint: dict, path: str, expected: dict) -> None:
     """A loaded offline checkpoint must share the architecture of the run (the task's dimensions included)."""
-    saved = {**ARCHITECTURE_DEFAULTS, **checkpoint["architecture"]}
+    saved = checkpoint["architecture"]
     mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items() if saved.get(k) != v]
     if mismatches:
         raise SystemExit(f"--load-offline {path} does not fit this run:\n  " + "\n  ".join(mismatches)

@@ -726,9 +726,6 @@ def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
             "std_parameterization": args.std_parameterization}
 
 
-# what a checkpoint written before an entry existed had: LayerNorm was always on
-ARCHITECTURE_DEFAULTS = {"critic_layernorm": True, "actor_layernorm": True, "std_parameterization": "exp"}
-
 
 def agent_state(agent: Agent) -> dict:
     state = {k: m.state_dict() for k, m in agent.modules().items()}
@@ -776,7 +773,7 @@ def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
 
 def check_architecture(checkpoint: dict, path: str, expected: dict) -> None:
     """A loaded offline checkpoint must share the architecture of the run (the task's dimensions included)."""
-    saved = {**ARCHITECTURE_DEFAULTS, **checkpoint["architecture"]}
+    saved = checkpoint["architecture"]
     mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items() if saved.get(k) != v]
     if mismatches:
         raise SystemExit(f"--load-offline {path} does not fit this run:\n  " + "\n  ".join(mismatches)
@@ -884,15 +881,6 @@ def fixed_shift_actions(num_actions: int, act_dim: int, seed: int, device: torch
     return (torch.rand(num_actions, act_dim, generator=generator) * 2 - 1).to(device)
 
 
-def offline_reference(args: Args, agent: Agent, run_dir: Path, act_dim: int,
-                      device: torch.device) -> tuple[CriticEnsemble | None, torch.Tensor | None]:
-    """Q_off (frozen) and the fixed actions of Eq. 3.5 when the critic-shift penalty or the diagnostics use them."""
-    if not (args.critic_shift_alpha > 0 or args.diagnostics):
-        return None, None
-    return (frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device),
-            fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device))
-
-
 class CriticDiagnostics:
     """--diagnostics (thesis §3.3), online: Q-update volatility and the critic shift, every --log-every steps in
     TensorBoard and diagnostics.csv, and actor + critic snapshots for SQOR / SQOG (plots/diagnostics.py).
@@ -949,6 +937,19 @@ class CriticDiagnostics:
             (self.run_dir / "diagnostics").mkdir(exist_ok=True)
             save_atomic({"step": step, "actor": agent.actor.state_dict(), "critic": agent.critic.state_dict()},
                         self.run_dir / "diagnostics" / f"step_{step}.pt")
+
+
+def critic_shift_and_diagnostics(args: Args, agent: Agent, run_dir: Path, state: dict, act_dim: int,
+                                 device: torch.device) -> tuple[tuple | None, CriticDiagnostics | None]:
+    """The online phase's uses of Eq. 3.5's Q_off (frozen) and fixed actions: (Q_off, actions) for the critic-shift
+    penalty (--critic-shift-alpha > 0, else None) and the --diagnostics logger (else None), which measures the shift."""
+    if not (args.critic_shift_alpha > 0 or args.diagnostics):
+        return None, None
+    offline_critic = frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device)
+    fixed_actions = fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device)
+    critic_shift = (offline_critic, fixed_actions) if args.critic_shift_alpha > 0 else None
+    diagnostics = CriticDiagnostics(args, run_dir, state, offline_critic, fixed_actions, device) if args.diagnostics else None
+    return critic_shift, diagnostics
 
 
 def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest):
@@ -1094,9 +1095,7 @@ def main(args: Args) -> Path:
         agent = keep_only_the_actor(agent, args, obs_dim, act_dim, device)
         state["critic_reset"] = True
     set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
-    offline_critic, fixed_actions = offline_reference(args, agent, run_dir, act_dim, device)  # Eq. 3.5's, when used
-    critic_shift = (offline_critic, fixed_actions) if args.critic_shift_alpha > 0 else None
-    diagnostics = CriticDiagnostics(args, run_dir, state, offline_critic, fixed_actions, device) if args.diagnostics else None
+    critic_shift, diagnostics = critic_shift_and_diagnostics(args, agent, run_dir, state, act_dim, device)
 
     def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
         if step < args.presample_steps:
