@@ -21,6 +21,13 @@ DAPG_DIR = SHARED / "data" / "dapg"
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 
+def pytest_configure(config):
+    """The suite's settings (here, so that the top level holds only the card's files): libraries' deprecation
+    and user warnings (gymnasium, minari, torch) stay out of the report."""
+    for category in ("DeprecationWarning", "UserWarning"):
+        config.addinivalue_line("filterwarnings", f"ignore::{category}")
+
+
 @pytest.fixture(autouse=True)
 def minari_cache(tmp_path, monkeypatch):
     """Every test gets an empty Minari cache of its own and must leave no maze xml behind."""
