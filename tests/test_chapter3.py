@@ -51,7 +51,7 @@ def test_layernorm_flags_remove_the_norms_and_are_part_of_the_architecture(tmp_p
     args = tiny_agent(critic_layernorm=False)[0]
     arch = cql.architecture(args, 4, 2)
     assert arch["critic_layernorm"] is False and arch["actor_layernorm"] is True
-    # an offline.pt with LayerNorm does not load into a run without; one older than the entry loads as "with"
+    # an offline.pt with LayerNorm does not load into a run without; one without the entry is refused, naming it
     path = tmp_path / "offline.pt"
     torch.save({"agent": {"cql_multiplier_param": None}, "algo": "cql",
                 "architecture": cql.architecture(tiny_agent()[0], 4, 2)}, path)
@@ -59,8 +59,9 @@ def test_layernorm_flags_remove_the_norms_and_are_part_of_the_architecture(tmp_p
         cql.check_architecture(cql.load_offline_checkpoint(str(path), cql.STARTS_FROM), str(path), arch)
     old = {k: v for k, v in cql.architecture(tiny_agent()[0], 4, 2).items() if not k.endswith("layernorm")}
     torch.save({"agent": {"cql_multiplier_param": None}, "algo": "cql", "architecture": old}, path)
-    cql.check_architecture(cql.load_offline_checkpoint(str(path), cql.STARTS_FROM), str(path),
-                           cql.architecture(tiny_agent()[0], 4, 2))
+    with pytest.raises(SystemExit, match="critic_layernorm: checkpoint None, this run True"):
+        cql.check_architecture(cql.load_offline_checkpoint(str(path), cql.STARTS_FROM), str(path),
+                               cql.architecture(tiny_agent()[0], 4, 2))
 
 
 def test_online_learning_rates_leave_the_offline_phase_alone(pointmaze_data, tmp_path):
