@@ -752,7 +752,6 @@ def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
             "std_parameterization": args.std_parameterization}
 
 
-
 def agent_state(agent: Agent) -> dict:
     state = {k: m.state_dict() for k, m in agent.modules().items()}
     state["log_temperature"] = agent.log_temperature.detach().cpu()
