@@ -220,6 +220,19 @@ def quiet_arch():
         yield
 
 
+@contextlib.contextmanager
+def seeded_global_numpy(seed: int):
+    """rliable's StratifiedIndependentBootstrap (a list of score arrays) draws its resamples from numpy's global RNG
+    (np.random.choice), not from the random_state it is handed: seed that RNG for the call, so that an interval
+    does not depend on what drew from it before in the process, and give back its state after."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def aggregate(per_task: dict[str, list[float]], reps: int = 2_000, seed: int = 0) -> dict:
     """Across tasks (rliable): mean of the task means and IQM of all runs' scores, stratified-bootstrap 95 % CIs."""
     from rliable import library as rly
@@ -232,7 +245,7 @@ def aggregate(per_task: dict[str, list[float]], reps: int = 2_000, seed: int = 0
     def mean_and_iqm(*task_scores: np.ndarray) -> np.ndarray:
         return np.array([np.mean([t.mean() for t in task_scores]), iqm(np.concatenate(task_scores))])
 
-    with quiet_arch():
+    with quiet_arch(), seeded_global_numpy(seed):
         point, interval = rly.get_interval_estimates({"x": scores}, mean_and_iqm, reps=reps,
                                                      random_state=np.random.RandomState(seed))
     (mean_low, iqm_low), (mean_high, iqm_high) = interval["x"]
@@ -253,7 +266,7 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 2_000, 
     from rliable import library as rly
     from rliable import metrics as rlm
 
-    with quiet_arch():
+    with quiet_arch(), seeded_global_numpy(seed):
         point, interval = rly.get_interval_estimates({"x": [x, y]}, rlm.probability_of_improvement, reps=reps,
                                                      random_state=np.random.RandomState(seed))
     low, high = np.ravel(interval["x"])  # [2, 1]: the lower and upper bound

@@ -158,6 +158,19 @@ def test_offline_curves_come_from_the_loaded_offline_jobs(tmp_path):
     assert steps.tolist() == [100, 200] and success.tolist() == [[0.1, 0.4]]
 
 
+def test_bootstrap_intervals_do_not_depend_on_numpy_global_rng():
+    """rliable resamples a list of score arrays with np.random.choice: the interval must come from the seed alone
+    (tables rebuilt from a clone print the committed intervals), and the global state must be given back."""
+    x, y = np.array([[0.25], [0.45], [0.35]]), np.array([[0.35], [0.45], [0.30]])  # [runs, tasks]
+    per_task = {"a": [0.1, 0.5, 0.3], "b": [0.9, 0.4]}
+    results = []
+    for global_seed in (1, 2):
+        np.random.seed(global_seed)
+        results.append((metrics.probability_of_improvement(x, y)["ci"], metrics.aggregate(per_task)["mean_ci"]))
+        assert np.random.randint(1 << 30) == np.random.RandomState(global_seed).randint(1 << 30)  # state given back
+    assert results[0] == results[1]
+
+
 def test_rliable_estimators_on_known_scores(tmp_path):
     better, worse = np.array([[0.9], [0.8], [0.7]]), np.array([[0.1], [0.2], [0.3]])  # [runs, tasks]
     assert metrics.probability_of_improvement(better, worse)["p"] == 1.0
