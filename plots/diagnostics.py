@@ -73,9 +73,9 @@ def run_diagnostics(run_dir: Path, num_states: int = 1000, seed: int = 0) -> lis
     run_dir = Path(run_dir)
     snapshots = sorted((run_dir / "diagnostics").glob("step_*.pt"), key=lambda p: int(re.findall(r"\d+", p.name)[0]))
     if not snapshots:
-        raise metrics.RunError(f"{run_dir}: no diagnostics/step_*.pt snapshots (run it with --diagnostics)")
+        raise metrics.RunError("no diagnostics/step_*.pt snapshots (run it with --diagnostics)")
     if not (run_dir / "final.pt").exists():
-        raise metrics.RunError(f"{run_dir}: no final.pt yet (SQOR / SQOG need the final critic)")
+        raise metrics.RunError("no final.pt yet (SQOR / SQOG need the final critic)")
     module, args, agent, final = build_agent(run_dir)
     offline_path = Path(args.load_offline) if args.load_offline else run_dir / "offline.pt"
     offline_actor = copy.deepcopy(agent.actor)
