@@ -84,7 +84,8 @@ class Args:
     batch_size: int = 256
     """transitions per gradient step"""
     utd: int = 1
-    """gradient steps per online env step (update-to-data ratio)"""
+    """critic steps per online env step (update-to-data ratio); above 1 as WSRL's update_high_utd: one batch of utd x
+    --batch-size split into utd minibatches, a critic step on each, then one actor step on the whole batch"""
     warmup_steps: int = 0
     """online steps collected by the frozen pretrained policy before the first online update, which comes once the
     buffer holds a batch (per method as WSRL's launchers: CQL, Cal-QL, IQL 0; ANCHOR and WSRL 5,000, Table C.1)"""
@@ -161,6 +162,8 @@ class Args:
     on (antmaze; WSRL's cql_autotune_alpha)"""
     cql_target_gap: float = 0.8
     """target of the logsumexp - Q(data) gap, with --cql-lagrange"""
+    cql_multiplier_lr: float = 3e-4
+    """Adam learning rate of the CQL Lagrange multiplier, with --cql-lagrange (WSRL's cql_alpha_lagrange optimiser)"""
     max_target_backup: bool = False
     """TD target: max over cql_n_actions next actions of the min over 2 target members (every paper domain, as
     WSRL's cql_max_target_backup)"""
@@ -191,8 +194,7 @@ PRESETS = {
                     offline_eval_every=50_000, log_every=5_000, checkpoint_every=50_000),
     "pointmaze": dict(),  # the Args defaults above
 }
-TASK_PRESETS = {
-    "door-binary": dict(utd=16),  # the WSRL setting the thesis kept (Table C.1)
+TASK_PRESETS = {  # door-binary: UTD 1 as WSRL's launch_cql_finetune.sh (Table C.1's 16 is ANCHOR's own)
     # a mid-distance pair: the far (1,1)->(6,6) is not solved within a CPU budget (0/10 after 18K updates)
     "pointmaze-medium": dict(offline_steps=18_000, online_steps=12_000, tau=0.005, maze_goal=(4, 4)),
     "pointmaze-large": dict(offline_steps=30_000, online_steps=30_000, tau=0.005),
@@ -217,8 +219,8 @@ FLAG_DOMAINS = {  # what each numeric flag accepts (DOMAIN_TESTS); check_flags r
     "log_every": "int >= 1", "checkpoint_every": "int >= 1", "save_offline_every": "int >= 0",
     "snapshot_every": "int >= 1", "snapshot_until": "int >= 0",
     "alpha_off": ">= 0", "alpha_on": ">= 0", "cql_n_actions": "int >= 1", "cql_temperature": "> 0",
-    "cql_target_gap": "finite", "critic_shift_alpha": ">= 0", "critic_shift_actions": "int >= 1",
-    "offline_ratio": "in [0, 1]",
+    "cql_target_gap": "finite", "cql_multiplier_lr": "> 0", "critic_shift_alpha": ">= 0",
+    "critic_shift_actions": "int >= 1", "offline_ratio": "in [0, 1]",
 }
 DOMAIN_TESTS = {  # domain: (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
@@ -251,9 +253,9 @@ def check_flags(args: Args) -> None:
     if args.online_steps and args.warmup_steps > args.online_steps:
         refuse(f"--warmup-steps {args.warmup_steps} exceeds --online-steps {args.online_steps}: no online update would "
                "run (equal: a run that only collects and evaluates)")
-    if args.warmup_steps < args.online_steps < args.batch_size:
-        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size}: no online update would run "
-               "(updates start once the online buffer holds a batch)")
+    if args.warmup_steps < args.online_steps < args.batch_size * args.utd:
+        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size} x --utd {args.utd}: no online "
+               "update would run (updates start once the online buffer holds a batch)")
 
 
 def resolve_args(argv: list[str] | None = None) -> Args:
@@ -298,6 +300,7 @@ def torch_device(args: Args) -> torch.device:
 
 # ---- networks ----
 LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's std clip (wsrl/networks/actor_critic_nets.py)
+LAYERNORM_EPS = 1e-6  # flax's LayerNorm (torch's default 1e-5 shifts the small-init last hidden layer's output)
 
 
 def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> None:
@@ -318,7 +321,8 @@ class Actor(nn.Module):
         super().__init__()
         layers, d = [], obs_dim
         for h in hidden:
-            layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()] if layernorm else [nn.Linear(d, h), nn.ReLU()]
+            norm = [nn.LayerNorm(h, eps=LAYERNORM_EPS)] if layernorm else []
+            layers += [nn.Linear(d, h), *norm, nn.ReLU()]
             d = h
         if kernel_scale_final is not None and hidden:
             last_hidden = layers[-3] if layernorm else layers[-2]
@@ -356,13 +360,15 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """num_critics Q-networks on concat(s, a) held as stacked weights: one batched matmul per layer.
-    Hidden layers: LayerNorm with a per-member scale and shift (unless layernorm=False), then ReLU."""
+    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked weights (one
+    batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless layernorm=False) and ReLU;
+    the output layer is one for all members, as in WSRL, whose ensemblize vmaps only the hidden MLP and whose
+    Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True,
                  kernel_scale_final: float | None = None):
         super().__init__()
-        sizes = (in_dim, *hidden, 1)
+        sizes = (in_dim, *hidden)
         self.num_critics = num_critics
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -371,9 +377,10 @@ class CriticEnsemble(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
         if kernel_scale_final is not None and hidden:
-            small_orthogonal_(self.weights[-2], self.biases[-2], kernel_scale_final)
+            small_orthogonal_(self.weights[-1], self.biases[-1], kernel_scale_final)
         self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
         self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
+        self.head = nn.Linear(sizes[-1], 1)  # shared by all members
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
@@ -384,18 +391,19 @@ class CriticEnsemble(nn.Module):
         params = [list(p) for p in (self.weights, self.biases, self.norm_scales, self.norm_shifts)]
         if members is not None:
             params = [[p[members] for p in group] for group in params]
+        head = [self.head.weight, self.head.bias]
         if detach_params:
-            params = [[p.detach() for p in group] for group in params]
+            params, head = [[p.detach() for p in group] for group in params], [p.detach() for p in head]
         weights, biases, scales, shifts = params
         x = torch.cat([obs, action], -1)
-        x = x.unsqueeze(0).expand(weights[0].shape[0], *x.shape)  # [M, N, in]
+        x = x.unsqueeze(0).expand(len(self.weights[0]) if members is None else len(members), *x.shape)  # [M, N, in]
         for k, (w, b) in enumerate(zip(weights, biases)):
-            x = torch.baddbmm(b, x, w)  # [M, N, out]
+            x = torch.baddbmm(b, x, w)  # [M, N, hidden]
             if k < len(scales):
-                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:]), scales[k]).relu_()
-            elif k < len(weights) - 1:  # a hidden layer without LayerNorm
+                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:], eps=LAYERNORM_EPS), scales[k]).relu_()
+            else:  # a hidden layer without LayerNorm
                 x = x.relu_()
-        return x.squeeze(-1)
+        return F.linear(x, *head).squeeze(-1)
 
     def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
                         members: torch.Tensor | None = None) -> torch.Tensor:
@@ -410,7 +418,7 @@ class Agent:
     actor: Actor
     critic: CriticEnsemble
     target_critic: CriticEnsemble
-    log_temperature: torch.Tensor  # learnable log of the entropy temperature
+    temperature_param: torch.Tensor  # softplus of it: the entropy temperature (WSRL's GeqLagrangeMultiplier)
     cql_multiplier_param: torch.Tensor  # softplus of it: the Lagrange multiplier of the CQL gap (--cql-lagrange)
     actor_optimizer: torch.optim.Optimizer
     critic_optimizer: torch.optim.Optimizer
@@ -432,35 +440,42 @@ def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> 
                              for _ in range(2))
     target_critic.load_state_dict(critic.state_dict())
     target_critic.requires_grad_(False)
-    log_temperature = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
-    # softplus^-1(1): WSRL's cql_alpha_lagrange_init 1.0 under its softplus parameterisation (wsrl/networks/lagrange.py)
+    # softplus^-1 of the initial values: WSRL's temperature_init and cql_alpha_lagrange_init 1.0 under its softplus
+    # parameterisation of both (wsrl/networks/lagrange.py)
+    temperature_param = torch.tensor(math.log(math.expm1(args.init_temperature)), device=device, requires_grad=True)
     cql_multiplier_param = torch.tensor(math.log(math.e - 1.0), device=device, requires_grad=True)
     # a CUDA graph replays the optimiser step too: Adam must then keep its step count on the device
     capturable = device.type == "cuda" and args.compile and args.compile_mode == "reduce-overhead"
     return Agent(
-        actor, critic, target_critic, log_temperature, cql_multiplier_param,
+        actor, critic, target_critic, temperature_param, cql_multiplier_param,
         torch.optim.Adam(actor.parameters(), lr=args.actor_lr, foreach=True, capturable=capturable),
         torch.optim.Adam(critic.parameters(), lr=args.critic_lr, foreach=True, capturable=capturable),
-        torch.optim.Adam([log_temperature], lr=args.temperature_lr, capturable=capturable),
-        torch.optim.Adam([cql_multiplier_param], lr=args.critic_lr, capturable=capturable),
+        torch.optim.Adam([temperature_param], lr=args.temperature_lr, capturable=capturable),
+        torch.optim.Adam([cql_multiplier_param], lr=args.cql_multiplier_lr, capturable=capturable),
     )
 
 
 # ---- algorithm ----
+# An update follows WSRL's (wsrl/agents/sac.py, cql.py, common/common.py): each loss draws its own random numbers
+# and every gradient is taken at the parameters before the update; online at --utd > 1, one batch of utd minibatches
+# takes utd critic steps, then actor, temperature and multiplier take one step on the whole batch.
 def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
-    """k distinct members drawn at random; None (all members, nothing drawn) when k >= num_critics: the losses
-    that use them are symmetric in the members, and a draw left unused would put --compile on another random stream."""
-    return torch.randperm(num_critics, device=device)[:k] if k < num_critics else None
+    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None (all
+    members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
+    return torch.randint(num_critics, (k,), device=device) if k < num_critics else None
 
 
-def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, next_actions: torch.Tensor,
-            args: Args) -> torch.Tensor:
-    """Squared TD error of every member against r + gamma (1 - d) min over 2 random target members.
+def backup_actions(args: Args) -> int:
+    """Policy samples per next state in the TD target and the temperature's entropy estimate: cql_n_actions with the
+    max-target backup, else one (WSRL's _compute_next_actions)."""
+    return args.cql_n_actions if args.max_target_backup else 1
 
-    q_data [E, B]; next_actions [B, n, A] sampled at s' (n > 1 with max-target backup). No entropy in
-    the target (protocol §5).
-    """
+
+def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, args: Args) -> torch.Tensor:
+    """Squared TD error of every member (q_data [E, B]) against r + gamma (1 - d) min over 2 random target members, at
+    policy samples of its own at s' (the max over them: the max-target backup). No entropy in the target (protocol §5)."""
     with torch.no_grad():
+        next_actions = agent.actor.sample(batch["next_obs"], backup_actions(args))[0]  # [B, n, A]
         members = random_members(args.num_critics, 2, q_data.device)
         next_q = agent.target_critic.forward_actions(batch["next_obs"], next_actions, members)  # [2, B, n]
         next_q = next_q.min(0).values.max(-1).values  # [B]
@@ -468,44 +483,51 @@ def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, 
     return (q_data - target).pow(2).mean()  # the mean over members and batch, as WSRL's critic_loss_fn
 
 
-def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, current: tuple, next_: tuple,
-            args: Args) -> torch.Tensor:
-    """Per-member Cal-QL gap logsumexp_a Q(s, a) - Q(s, a_data) on 2 random members ([2]) and the
-    fraction of policy-action Q-values raised to the MC-return lower bound.
+def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor,
+            args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Per-member Cal-QL gap logsumexp_a Q(s, a) - Q(s, a_data) on 2 random members ([2]) and, to log, the share of
+    the sampled Q-values raised to the MC-return lower bound.
 
-    current / next_: (actions [B, n, A], log-probs [B, n]) of the policy at s and at s'; uniform actions
-    complete the 3n samples. Only the 2 chosen members are evaluated on them.
+    The logsumexp runs over n uniform actions and n policy samples at s and at s' each, all drawn here; only the 2
+    drawn members are evaluated on them; the policy samples' Q-values are bounded below by the MC return. q_data [E, B].
     """
-    obs = batch["obs"]
-    batch_size, n, act_dim = current[0].shape
-    members = random_members(args.num_critics, 2, obs.device)
+    obs, (batch_size, act_dim), n = batch["obs"], batch["actions"].shape, args.cql_n_actions
     uniform = torch.rand(batch_size, n, act_dim, device=obs.device) * 2 - 1
-    actions = torch.cat([uniform, current[0], next_[0]], 1)  # [B, 3n, A]
-    q = agent.critic.forward_actions(obs, actions, members)  # [2, B, 3n]
+    with torch.no_grad():
+        current_actions, current_log_probs = agent.actor.sample(obs, n)  # [B, n, A], [B, n]
+        next_actions, next_log_probs = agent.actor.sample(batch["next_obs"], n)
+    members = random_members(args.num_critics, 2, obs.device)
+    q = agent.critic.forward_actions(obs, torch.cat([uniform, current_actions, next_actions], 1), members)  # [2, B, 3n]
     q_uniform, q_current, q_next = q.split(n, -1)  # each [2, B, n]
     lower_bound = batch["mc_returns"].view(1, batch_size, 1)  # V^mu(s) by the MC return-to-go of s
-    bound_rate = torch.cat([q_current, q_next], -1).lt(lower_bound).float().mean()
+    # WSRL's calql_bound_rate: a share of all 3n samples' Q-values (the uniform ones have no bound)
+    bound_rate = torch.cat([q_current, q_next], -1).lt(lower_bound).float().sum() / q.numel()
     q_current, q_next = torch.maximum(q_current, lower_bound), torch.maximum(q_next, lower_bound)
     q_data_members = q_data if members is None else q_data[members]  # [2, B]
     if args.cql_importance_sample:  # divide by each sample's density: uniform 0.5^A, the policy's pi(a|s)
-        logits = torch.cat([q_uniform + act_dim * math.log(2.0), q_current - current[1], q_next - next_[1]], -1)
-    else:
-        logits = torch.cat([q_uniform, q_data_members.unsqueeze(-1), q_current, q_next], -1)
+        logits = torch.cat([q_uniform + act_dim * math.log(2.0), q_current - current_log_probs, q_next - next_log_probs], -1)
+    else:  # Q(s, a_data) joins, less log(3n + 1) (WSRL's): a mean of the exponentials rather than their sum
+        logits = torch.cat([q_uniform, q_current, q_next, q_data_members.unsqueeze(-1)], -1)
+        logits = logits - math.log(3 * n + 1) * args.cql_temperature
     logsumexp = torch.logsumexp(logits / args.cql_temperature, -1) * args.cql_temperature  # [2, B]
-    return (logsumexp - q_data_members).mean(1), bound_rate
+    return (logsumexp - q_data_members).mean(1), {"losses/calql_bound_rate": bound_rate}
 
 
-def cql_penalty(agent: Agent, gap: torch.Tensor, cql_alpha: float, args: Args) -> tuple[torch.Tensor, torch.Tensor]:
+def cql_penalty(agent: Agent, gap: torch.Tensor, cql_alpha: float, args: Args) -> torch.Tensor:
     """alpha * the gap's mean over the drawn members, as WSRL's (wsrl/agents/cql.py, critic_loss_fn): against the TD
     loss's mean over all members, at 10 critics each drawn member's gap weighs 5 alpha times its TD error. With
-    --cql-lagrange the multiplier lambda takes alpha's place (WSRL's cql_autotune_alpha): lambda (gap - target), and
-    lambda's own loss -lambda (gap - target), which raises lambda while the gap exceeds the target."""
+    --cql-lagrange the multiplier lambda takes alpha's place (WSRL's cql_autotune_alpha): lambda (gap - target)."""
     if not args.cql_lagrange:
-        return cql_alpha * gap.mean(), torch.zeros((), device=gap.device)
-    multiplier = F.softplus(agent.cql_multiplier_param)
-    penalty = multiplier.detach() * (gap - args.cql_target_gap).mean()
-    multiplier_loss = -multiplier * (gap.detach() - args.cql_target_gap).mean()
-    return penalty, multiplier_loss
+        return cql_alpha * gap.mean()
+    return F.softplus(agent.cql_multiplier_param).detach() * (gap - args.cql_target_gap).mean()
+
+
+def multiplier_loss(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> torch.Tensor:
+    """The loss of the CQL multiplier lambda (--cql-lagrange), WSRL's cql_alpha_loss_fn: -lambda (gap - target), the gap
+    one of its own draws and without gradient; it raises lambda while the gap exceeds the target."""
+    with torch.no_grad():
+        gap = cql_gap(agent, batch, agent.critic(batch["obs"], batch["actions"]), args)[0]
+    return -F.softplus(agent.cql_multiplier_param) * (gap.mean() - args.cql_target_gap)
 
 
 def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor,
@@ -523,68 +545,109 @@ def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs:
     return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
 
 
-def actor_loss(agent: Agent, obs: torch.Tensor, temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """SAC actor loss against the min over all members; returns the loss and the log-probs [B]."""
+def actor_loss(agent: Agent, obs: torch.Tensor, temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """SAC actor loss against the min over all members; also the log-probs [B] and what else to log (nothing)."""
     actions, log_prob = agent.actor.sample(obs)
     q = agent.critic(obs, actions, detach_params=True).min(0).values  # [B]
-    return (temperature * log_prob - q).mean(), log_prob
+    return (temperature * log_prob - q).mean(), log_prob, {}
 
 
-def temperature_loss(agent: Agent, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
-    return -(agent.log_temperature.exp() * (log_prob.detach() + target_entropy)).mean()
+def temperature_loss(agent: Agent, next_obs: torch.Tensor, num_samples: int, target_entropy: float) -> torch.Tensor:
+    """WSRL's temperature_loss_fn: softplus(param) (H - target entropy), H estimated from policy samples of its own
+    at s' (as many per state as the TD target takes)."""
+    with torch.no_grad():
+        log_prob = agent.actor.sample(next_obs, num_samples)[1]  # [B, n]
+    return F.softplus(agent.temperature_param) * (-log_prob.mean() - target_entropy)
+
+
+def critic_objective(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
+                     critic_shift: tuple | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The critic's loss: TD, the CQL penalty (cql_alpha > 0) and Eq. 3.5's penalty (critic_shift: (Q_off, fixed
+    actions), online with --critic-shift-alpha > 0); also its parts, detached."""
+    q_data = agent.critic(batch["obs"], batch["actions"])  # [E, B]
+    critic_td = td_loss(agent, batch, q_data, args)
+    gap = penalty = shift = torch.zeros((), device=q_data.device)
+    gap_logs = {}
+    if cql_alpha > 0:
+        gap, gap_logs = cql_gap(agent, batch, q_data, args)
+        penalty = cql_penalty(agent, gap, cql_alpha, args)
+    if critic_shift is not None:
+        shift = critic_shift_kl(agent.critic, critic_shift[0], batch["obs"], batch["actions"], critic_shift[1])
+    return critic_td + penalty + args.critic_shift_alpha * shift, {
+        "losses/critic_td": critic_td.detach(), "losses/cql_gap": gap.detach().mean(), "losses/cql_penalty": penalty.detach(),
+        "losses/critic_shift": shift.detach(), "losses/q_data": q_data.detach().mean(), **gap_logs}
+
+
+def actor_objective(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
+                    **actor_terms) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The losses of actor, temperature and (with --cql-lagrange and the CQL term on) CQL multiplier, summed: each
+    reaches its own parameters only (the actor's sees critic and temperature detached, the others the actor's samples
+    without gradient). actor_terms: the method's own terms of the actor loss."""
+    temperature = F.softplus(agent.temperature_param).detach()
+    policy_loss, log_prob, logs = actor_loss(agent, batch["obs"], temperature, **actor_terms)
+    alpha_loss = temperature_loss(agent, batch["next_obs"], backup_actions(args), -float(batch["actions"].shape[-1]))
+    total = policy_loss + alpha_loss
+    if args.cql_lagrange and cql_alpha > 0:
+        total = total + multiplier_loss(agent, batch, args)
+    return total, {"losses/actor": policy_loss.detach(), "losses/temperature": alpha_loss.detach(),
+                   "charts/temperature": temperature, "charts/entropy": -log_prob.detach().mean(), **logs}
+
+
+def optimizer_step(loss: torch.Tensor, optimizers: list[torch.optim.Optimizer],
+                   idle: tuple[torch.optim.Optimizer, ...] = ()) -> None:
+    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's agent
+    does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves them."""
+    for optimizer in (*optimizers, *idle):
+        optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    for optimizer in optimizers:
+        optimizer.step()
+    for optimizer in idle:
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                p.grad = torch.zeros_like(p)
+        optimizer.step()
+
+
+def soft_update(agent: Agent, tau: float) -> None:
+    with torch.no_grad():
+        torch._foreach_lerp_(list(agent.target_critic.parameters()), list(agent.critic.parameters()), tau)
 
 
 def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
-                critic_shift: tuple | None = None) -> dict[str, torch.Tensor]:
-    """One gradient step of critic, actor and temperature; returns detached losses (no host sync).
+                critic_shift: tuple | None = None, **actor_terms) -> dict[str, torch.Tensor]:
+    """One update of every network, as WSRL's update: all losses at the parameters before it (the actor's loss sees
+    the critic before its step), then the target's soft update. Returns detached losses (no host sync)."""
+    critic_loss, critic_logs = critic_objective(agent, batch, cql_alpha, args, critic_shift)
+    others_loss, others_logs = actor_objective(agent, batch, cql_alpha, args, **actor_terms)
+    optimizer_step(critic_loss + others_loss, [agent.critic_optimizer, agent.actor_optimizer, agent.temperature_optimizer,
+                                               agent.multiplier_optimizer])
+    soft_update(agent, args.tau)
+    return {**critic_logs, **others_logs}
 
-    critic_shift: (Q_off, fixed actions) to add the penalty of Eq. 3.5 (online, --critic-shift-alpha > 0)."""
-    obs = batch["obs"]
-    act_dim = batch["actions"].shape[-1]
-    use_cql = cql_alpha > 0
-    n = args.cql_n_actions if use_cql or args.max_target_backup else 1
-    with torch.no_grad():  # policy samples at s' for the TD target and, with the CQL term, at s too
-        next_ = agent.actor.sample(batch["next_obs"], n)  # (actions [B, n, A], log-probs [B, n])
-        current = agent.actor.sample(obs, n) if use_cql else None
-    q_data = agent.critic(obs, batch["actions"])  # [E, B]
-    critic_td = td_loss(agent, batch, q_data, next_[0] if args.max_target_backup else next_[0][:, :1], args)
-    if use_cql:
-        gap, bound_rate = cql_gap(agent, batch, q_data, current, next_, args)
-        penalty, multiplier_loss = cql_penalty(agent, gap, cql_alpha, args)
-    else:
-        gap = penalty = multiplier_loss = bound_rate = torch.zeros((), device=obs.device)
-    shift = torch.zeros((), device=obs.device)
-    if critic_shift is not None:
-        shift = critic_shift_kl(agent.critic, critic_shift[0], obs, batch["actions"], critic_shift[1])
-    critic_total = critic_td + penalty + args.critic_shift_alpha * shift
-    agent.critic_optimizer.zero_grad(set_to_none=True)
-    critic_total.backward()
-    agent.critic_optimizer.step()
-    if args.cql_lagrange and use_cql:
-        agent.multiplier_optimizer.zero_grad(set_to_none=True)
-        multiplier_loss.backward()
-        agent.multiplier_optimizer.step()
 
-    temperature = agent.log_temperature.exp().detach()
-    policy_loss, log_prob = actor_loss(agent, obs, temperature)
-    agent.actor_optimizer.zero_grad(set_to_none=True)
-    policy_loss.backward()
-    agent.actor_optimizer.step()
-    alpha_loss = temperature_loss(agent, log_prob, -float(act_dim))
-    agent.temperature_optimizer.zero_grad(set_to_none=True)
-    alpha_loss.backward()
-    agent.temperature_optimizer.step()
+def critic_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
+                critic_shift: tuple | None = None, idle: tuple[torch.optim.Optimizer, ...] = ()) -> dict[str, torch.Tensor]:
+    """An update of the critic alone and the target's soft update (idle: optimizers that step on zero gradients)."""
+    critic_loss, logs = critic_objective(agent, batch, cql_alpha, args, critic_shift)
+    optimizer_step(critic_loss, [agent.critic_optimizer], idle)
+    soft_update(agent, args.tau)
+    return logs
 
-    with torch.no_grad():
-        target_params, params = list(agent.target_critic.parameters()), list(agent.critic.parameters())
-        torch._foreach_lerp_(target_params, params, args.tau)
-    return {
-        "losses/critic_td": critic_td.detach(), "losses/cql_gap": gap.detach().mean(), "losses/cql_penalty": penalty.detach(),
-        "losses/critic_shift": shift.detach(),
-        "losses/actor": policy_loss.detach(), "losses/temperature": alpha_loss.detach(), "losses/q_data": q_data.detach().mean(),
-        "charts/temperature": temperature, "charts/entropy": -log_prob.detach().mean(),
-        "losses/calql_bound_rate": bound_rate.detach(),
-    }
+
+def high_utd_update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
+                         critic_shift: tuple | None = None, **actor_terms) -> dict[str, torch.Tensor]:
+    """One online env step at --utd > 1, as WSRL's update_high_utd: the batch [utd * b] in utd disjoint minibatches,
+    each a critic step (each sees the last one's critic), then one step of actor, temperature and multiplier on the
+    whole batch, without a target update. As in WSRL, the optimizers a step leaves out step on zero gradients.
+    Returns detached losses, the critic's averaged over the minibatches."""
+    minibatches = {name: column.view(args.utd, -1, *column.shape[1:]) for name, column in batch.items()}  # [utd, b]
+    others = (agent.actor_optimizer, agent.temperature_optimizer, agent.multiplier_optimizer)
+    critic_logs = [critic_step(agent, {name: column[k] for name, column in minibatches.items()}, cql_alpha, args,
+                               critic_shift, others) for k in range(args.utd)]
+    others_loss, others_logs = actor_objective(agent, batch, cql_alpha, args, **actor_terms)
+    optimizer_step(others_loss, list(others), (agent.critic_optimizer,))
+    return {**{k: torch.stack([logs[k] for logs in critic_logs]).mean() for k in critic_logs[0]}, **others_logs}
 
 
 # ---- replay and evaluation ----
@@ -704,16 +767,19 @@ def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
 
 def agent_state(agent: Agent) -> dict:
     state = {k: m.state_dict() for k, m in agent.modules().items()}
-    state["log_temperature"] = agent.log_temperature.detach().cpu()
+    state["temperature_param"] = agent.temperature_param.detach().cpu()
     state["cql_multiplier_param"] = agent.cql_multiplier_param.detach().cpu()
     return state
 
 
 def load_agent_state(agent: Agent, state: dict) -> None:
+    if "temperature_param" not in state:
+        raise SystemExit("a checkpoint written before the agent followed WSRL's (a critic head shared by the members, "
+                         "a softplus temperature): start it again with this version")
     for k, m in agent.modules().items():
         m.load_state_dict(state[k])
     with torch.no_grad():
-        agent.log_temperature.copy_(state["log_temperature"])
+        agent.temperature_param.copy_(state["temperature_param"])
         agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
 
 
@@ -740,9 +806,9 @@ def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
         made_by = f"{checkpoint['algo']}.py" if "algo" in checkpoint else "an algos/ file older than the 'algo' entry"
         raise SystemExit(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining "
                          f"of {' or '.join(f'{a}.py' for a in starts_from)}: pass an offline.pt of one of them")
-    if "cql_multiplier_param" not in checkpoint["agent"]:
-        raise SystemExit(f"--load-offline {path}: written before the losses followed the thesis's code (WSRL's loss "
-                         "means, max-target backup, std and init): pretrain again with this version")
+    if "temperature_param" not in checkpoint["agent"]:
+        raise SystemExit(f"--load-offline {path}: written before the agent followed the thesis's code (WSRL's critic "
+                         "head shared by the members, softplus temperature, update order): pretrain again with this version")
     return checkpoint
 
 
@@ -927,10 +993,11 @@ def critic_shift_and_diagnostics(args: Args, agent: Agent, run_dir: Path, state:
     return critic_shift, diagnostics
 
 
-def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest):
-    """update(agent, batch, *rest), and with --diagnostics the Q-update volatility it causes on its batch."""
+def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest,
+              **keywords):
+    """update(agent, batch, *rest, **keywords), and with --diagnostics the Q-update volatility it causes on its batch."""
     q_before = diagnostics.before(agent, batch) if diagnostics else None
-    losses = update(agent, batch, *rest)
+    losses = update(agent, batch, *rest, **keywords)
     if diagnostics:
         diagnostics.after(agent, batch, q_before)
     return losses
@@ -1034,6 +1101,9 @@ def main(args: Args) -> Path:
     # agent, and the run's state: new, from --load-offline, or where --resume left off
     agent = make_agent(args, obs_dim, act_dim, device)
     update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
+    # online at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
+    online_update = update if args.utd == 1 else (
+        torch.compile(high_utd_update_step, mode=args.compile_mode) if args.compile else high_utd_update_step)
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
     expected = architecture(args, obs_dim, act_dim)
     state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
@@ -1095,12 +1165,12 @@ def main(args: Args) -> Path:
             for transition, mc_return in zip(episode, returns):
                 online_buffer.add(**transition, mc_returns=mc_return)
             episode = []
-        # no update before the online buffer holds a batch (WSRL's finetune.py), from a zero warm-up too
-        if step > args.warmup_steps and online_buffer.size >= args.batch_size:
-            for _ in range(args.utd):
-                batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
-                losses = diagnosed(diagnostics, update, agent, batch, args.alpha_on, args, critic_shift)
-                guard.update(losses, "online", step)
+        # one batch of utd minibatches from completed episodes, none before a batch's worth of steps and an episode's
+        # horizon have passed (WSRL's finetune.py waits max(batch, max_episode_steps) for Cal-QL), from a zero warm-up too
+        if step > args.warmup_steps and step >= max(args.batch_size * args.utd, env.horizon) and online_buffer.size:
+            batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * args.utd, args.offline_ratio)
+            losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
+            guard.update(losses, "online", step)
             updates_since_log += args.utd
         if step % args.log_every == 0:
             guard.check("online", step)

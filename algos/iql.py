@@ -180,8 +180,7 @@ PRESETS = {
                     expectile=0.7, awr_temperature=0.5, actor_dropout=0.1, **IQL_NETS),
     "pointmaze": dict(expectile=0.9, awr_temperature=10.0, actor_dropout=0.0, **IQL_NETS),  # antmaze's IQL settings
 }
-TASK_PRESETS = {
-    "door-binary": dict(utd=16),  # the WSRL setting the thesis kept (Table C.1)
+TASK_PRESETS = {  # door-binary: UTD 1 as WSRL's launch_cql_finetune.sh (Table C.1's 16 is ANCHOR's own)
     # a mid-distance pair: the far (1,1)->(6,6) is not solved within a CPU budget (0/10 after 18K updates)
     "pointmaze-medium": dict(offline_steps=18_000, online_steps=12_000, tau=0.005, maze_goal=(4, 4)),
     "pointmaze-large": dict(offline_steps=30_000, online_steps=30_000, tau=0.005),
@@ -237,9 +236,9 @@ def check_flags(args: Args) -> None:
     if args.online_steps and args.warmup_steps > args.online_steps:
         refuse(f"--warmup-steps {args.warmup_steps} exceeds --online-steps {args.online_steps}: no online update would "
                "run (equal: a run that only collects and evaluates)")
-    if args.warmup_steps < args.online_steps < args.batch_size:
-        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size}: no online update would run "
-               "(updates start once the online buffer holds a batch)")
+    if args.warmup_steps < args.online_steps < args.batch_size * args.utd:
+        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size} x --utd {args.utd}: no online "
+               "update would run (updates start once the online buffer holds a batch)")
 
 
 def resolve_args(argv: list[str] | None = None) -> Args:
@@ -284,6 +283,7 @@ def torch_device(args: Args) -> torch.device:
 
 # ---- networks ----
 LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's std clip (wsrl/networks/actor_critic_nets.py)
+LAYERNORM_EPS = 1e-6  # flax's LayerNorm (torch's default 1e-5 shifts the small-init last hidden layer's output)
 
 
 def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> None:
@@ -304,7 +304,8 @@ class Actor(nn.Module):
         super().__init__()
         layers, d = [], obs_dim
         for h in hidden:
-            layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()] if layernorm else [nn.Linear(d, h), nn.ReLU()]
+            norm = [nn.LayerNorm(h, eps=LAYERNORM_EPS)] if layernorm else []
+            layers += [nn.Linear(d, h), *norm, nn.ReLU()]
             d = h
         if kernel_scale_final is not None and hidden:
             last_hidden = layers[-3] if layernorm else layers[-2]
@@ -342,13 +343,15 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """num_critics Q-networks on concat(s, a) held as stacked weights: one batched matmul per layer.
-    Hidden layers: LayerNorm with a per-member scale and shift (unless layernorm=False), then ReLU."""
+    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked weights (one
+    batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless layernorm=False) and ReLU;
+    the output layer is one for all members, as in WSRL, whose ensemblize vmaps only the hidden MLP and whose
+    Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True,
                  kernel_scale_final: float | None = None):
         super().__init__()
-        sizes = (in_dim, *hidden, 1)
+        sizes = (in_dim, *hidden)
         self.num_critics = num_critics
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -357,9 +360,10 @@ class CriticEnsemble(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
         if kernel_scale_final is not None and hidden:
-            small_orthogonal_(self.weights[-2], self.biases[-2], kernel_scale_final)
+            small_orthogonal_(self.weights[-1], self.biases[-1], kernel_scale_final)
         self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
         self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
+        self.head = nn.Linear(sizes[-1], 1)  # shared by all members
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
@@ -370,18 +374,19 @@ class CriticEnsemble(nn.Module):
         params = [list(p) for p in (self.weights, self.biases, self.norm_scales, self.norm_shifts)]
         if members is not None:
             params = [[p[members] for p in group] for group in params]
+        head = [self.head.weight, self.head.bias]
         if detach_params:
-            params = [[p.detach() for p in group] for group in params]
+            params, head = [[p.detach() for p in group] for group in params], [p.detach() for p in head]
         weights, biases, scales, shifts = params
         x = torch.cat([obs, action], -1)
-        x = x.unsqueeze(0).expand(weights[0].shape[0], *x.shape)  # [M, N, in]
+        x = x.unsqueeze(0).expand(len(self.weights[0]) if members is None else len(members), *x.shape)  # [M, N, in]
         for k, (w, b) in enumerate(zip(weights, biases)):
-            x = torch.baddbmm(b, x, w)  # [M, N, out]
+            x = torch.baddbmm(b, x, w)  # [M, N, hidden]
             if k < len(scales):
-                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:]), scales[k]).relu_()
-            elif k < len(weights) - 1:  # a hidden layer without LayerNorm
+                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:], eps=LAYERNORM_EPS), scales[k]).relu_()
+            else:  # a hidden layer without LayerNorm
                 x = x.relu_()
-        return x.squeeze(-1)
+        return F.linear(x, *head).squeeze(-1)
 
     def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
                         members: torch.Tensor | None = None) -> torch.Tensor:
@@ -396,7 +401,7 @@ class Agent:
     actor: Actor
     critic: CriticEnsemble
     target_critic: CriticEnsemble
-    log_temperature: torch.Tensor  # learnable log of the entropy temperature
+    temperature_param: torch.Tensor  # softplus of it: the entropy temperature (WSRL's GeqLagrangeMultiplier)
     cql_multiplier_param: torch.Tensor  # softplus of it: the Lagrange multiplier of the CQL gap (--cql-lagrange)
     actor_optimizer: torch.optim.Optimizer
     critic_optimizer: torch.optim.Optimizer
@@ -410,33 +415,28 @@ class Agent:
             "multiplier_optimizer")}
 
 
-def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
-    actor = Actor(obs_dim, act_dim, args.actor_hidden, args.actor_layernorm, args.std_parameterization,
-                  args.kernel_scale_final).to(device)
-    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics, args.critic_layernorm,
-                                            kernel_scale_final=args.kernel_scale_final).to(device)
-                             for _ in range(2))
-    target_critic.load_state_dict(critic.state_dict())
-    target_critic.requires_grad_(False)
-    log_temperature = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
-    # softplus^-1(1): WSRL's cql_alpha_lagrange_init 1.0 under its softplus parameterisation (wsrl/networks/lagrange.py)
-    cql_multiplier_param = torch.tensor(math.log(math.e - 1.0), device=device, requires_grad=True)
-    # a CUDA graph replays the optimiser step too: Adam must then keep its step count on the device
-    capturable = device.type == "cuda" and args.compile and args.compile_mode == "reduce-overhead"
-    return Agent(
-        actor, critic, target_critic, log_temperature, cql_multiplier_param,
-        torch.optim.Adam(actor.parameters(), lr=args.actor_lr, foreach=True, capturable=capturable),
-        torch.optim.Adam(critic.parameters(), lr=args.critic_lr, foreach=True, capturable=capturable),
-        torch.optim.Adam([log_temperature], lr=args.temperature_lr, capturable=capturable),
-        torch.optim.Adam([cql_multiplier_param], lr=args.critic_lr, capturable=capturable),
-    )
 
 
 # ---- algorithm ----
 def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
-    """k distinct members drawn at random; None (all members, nothing drawn) when k >= num_critics: the losses
-    that use them are symmetric in the members, and a draw left unused would put --compile on another random stream."""
-    return torch.randperm(num_critics, device=device)[:k] if k < num_critics else None
+    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None (all
+    members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
+    return torch.randint(num_critics, (k,), device=device) if k < num_critics else None
+
+
+class Dropout(nn.Module):
+    """flax's Dropout: in training, each unit kept where a uniform draw is below 1 - rate (jax.random.bernoulli's
+    mask) and scaled by 1 / (1 - rate)."""
+
+    def __init__(self, rate: float):
+        super().__init__()
+        self.rate = rate
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training:
+            return x
+        keep = 1.0 - self.rate
+        return torch.where(torch.rand(x.shape, device=x.device) < keep, x / keep, torch.zeros((), dtype=x.dtype, device=x.device))
 
 
 class GaussianActor(Actor):
@@ -445,9 +445,9 @@ class GaussianActor(Actor):
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], dropout: float, layernorm: bool = True,
                  std_parameterization: str = "uniform", kernel_scale_final: float | None = None):
         super().__init__(obs_dim, act_dim, hidden, layernorm, std_parameterization, kernel_scale_final)
-        if dropout > 0:  # a Dropout after each ReLU
+        if dropout > 0:  # after each hidden Linear, before its LayerNorm and ReLU, as WSRL's MLP
             self.trunk = nn.Sequential(*[m for layer in self.trunk
-                                         for m in ([layer, nn.Dropout(dropout)] if isinstance(layer, nn.ReLU) else [layer])])
+                                         for m in ([layer, Dropout(dropout)] if isinstance(layer, nn.Linear) else [layer])])
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
@@ -468,14 +468,22 @@ class IQLAgent(Agent):
 
 
 def make_iql_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> IQLAgent:
-    """The shared agent (its temperature unused: IQL has no entropy term) with IQL's actor and V."""
-    agent = IQLAgent(**vars(make_agent(args, obs_dim, act_dim, device)))
-    agent.actor = GaussianActor(obs_dim, act_dim, args.actor_hidden, args.actor_dropout, args.actor_layernorm,
-                                args.std_parameterization, args.kernel_scale_final).to(device)
-    agent.actor_optimizer = torch.optim.Adam(agent.actor.parameters(), lr=args.actor_lr, foreach=True)
-    agent.value = CriticEnsemble(obs_dim, args.critic_hidden, 1, args.critic_layernorm).to(device)
-    agent.value_optimizer = torch.optim.Adam(agent.value.parameters(), lr=args.critic_lr, foreach=True)
-    return agent
+    """IQL's agent: the Gaussian actor, the critic ensemble and its target, and V. IQL has no entropy temperature and
+    no CQL multiplier: their entries hold untrained placeholders, so that the checkpoints keep the shared layout."""
+    actor = GaussianActor(obs_dim, act_dim, args.actor_hidden, args.actor_dropout, args.actor_layernorm,
+                          args.std_parameterization, args.kernel_scale_final).to(device)
+    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics, args.critic_layernorm,
+                                            kernel_scale_final=args.kernel_scale_final).to(device)
+                             for _ in range(2))
+    target_critic.load_state_dict(critic.state_dict())
+    target_critic.requires_grad_(False)
+    value = CriticEnsemble(obs_dim, args.critic_hidden, 1, args.critic_layernorm).to(device)
+    unused = [torch.zeros((), device=device, requires_grad=True) for _ in range(2)]
+    return IQLAgent(actor, critic, target_critic, *unused,
+                    torch.optim.Adam(actor.parameters(), lr=args.actor_lr, foreach=True),
+                    torch.optim.Adam(critic.parameters(), lr=args.critic_lr, foreach=True),
+                    *(torch.optim.Adam([p]) for p in unused), value=value,
+                    value_optimizer=torch.optim.Adam(value.parameters(), lr=args.critic_lr, foreach=True))
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
@@ -483,11 +491,19 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
     return (expectile - (diff < 0).float()).abs() * diff.pow(2)
 
 
-def value_loss(agent: IQLAgent, obs: torch.Tensor, q_target: torch.Tensor,
-               args: Args) -> tuple[torch.Tensor, torch.Tensor]:
-    """Expectile regression of V(s) on q_target [B]; also the advantage q_target - V(s) [B], without gradient."""
-    v = agent.value(obs, obs[:, :0])[0]  # [B]; V takes an action of width 0
-    return expectile_loss(q_target - v, args.expectile).mean(), (q_target - v).detach()
+def advantage_target(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args) -> torch.Tensor:
+    """The min over 2 random target members of Q(s, a_data) [B], without gradient (each loss draws its own members,
+    as WSRL's _get_ensemble_q_value)."""
+    with torch.no_grad():
+        members = random_members(args.num_critics, 2, batch["obs"].device)
+        return agent.target_critic(batch["obs"], batch["actions"], members).min(0).values
+
+
+def value_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args) -> tuple[torch.Tensor, torch.Tensor]:
+    """Expectile regression of V(s) on the target members' Q(s, a_data); also that Q's batch mean."""
+    q_target = advantage_target(agent, batch, args)  # [B]
+    v = agent.value(batch["obs"], batch["obs"][:, :0])[0]  # [B]; V takes an action of width 0
+    return expectile_loss(q_target - v, args.expectile).mean(), q_target.mean()
 
 
 def q_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], next_v: torch.Tensor, args: Args) -> torch.Tensor:
@@ -503,10 +519,13 @@ def gaussian_kl(mean: torch.Tensor, log_std: torch.Tensor, mean_off: torch.Tenso
     return (log_std_off - log_std + 0.5 * (var_ratio + ((mean - mean_off) / log_std_off.exp()).pow(2)) - 0.5).sum(-1)
 
 
-def actor_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], advantage: torch.Tensor,
+def actor_loss(agent: IQLAgent, batch: dict[str, torch.Tensor],
                args: Args) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-    """Advantage-weighted regression -E[min(exp(beta A), 100) log pi(a_data|s)]. The advantage carries no gradient,
-    so the loss reaches neither Q nor V. Also the weights [B] and the policy's (mean, log-std) on the batch."""
+    """Advantage-weighted regression -E[min(exp(beta A), 100) log pi(a_data|s)], A = Q - V(s) on target members of its
+    own draw and V before the update, without gradient: the loss reaches neither Q nor V. Also the weights [B] and the
+    policy's (mean, log-std) on the batch."""
+    with torch.no_grad():
+        advantage = advantage_target(agent, batch, args) - agent.value(batch["obs"], batch["obs"][:, :0])[0]  # [B]
     weights = (args.awr_temperature * advantage).exp().clamp(max=100.0)  # [B], IQL's clip
     mean, log_std = agent.actor(batch["obs"])
     z = (batch["actions"] - mean) / log_std.exp()
@@ -545,36 +564,45 @@ def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs:
     return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
 
 
+def optimizer_step(loss: torch.Tensor, optimizers: list[torch.optim.Optimizer],
+                   idle: tuple[torch.optim.Optimizer, ...] = ()) -> None:
+    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's agent
+    does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves them."""
+    for optimizer in (*optimizers, *idle):
+        optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    for optimizer in optimizers:
+        optimizer.step()
+    for optimizer in idle:
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                p.grad = torch.zeros_like(p)
+        optimizer.step()
+
+
+def soft_update(agent: Agent, tau: float) -> None:
+    with torch.no_grad():
+        torch._foreach_lerp_(list(agent.target_critic.parameters()), list(agent.critic.parameters()), tau)
+
+
 def update_step(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args, offline_actor: Actor | None = None,
                 kl_weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """One gradient step of V, the critics and the actor, then the target update; returns detached losses."""
-    obs = batch["obs"]
+    """One update of V, the critics and the actor, as WSRL's IQL update: every loss at the parameters before it (the
+    critics' target r + gamma V(s'), the actor's advantage with V before its step), then the target update. Returns
+    detached losses."""
     with torch.no_grad():
-        members = random_members(args.num_critics, 2, obs.device)
-        q_target = agent.target_critic(obs, batch["actions"], members).min(0).values  # [B]
-        next_v = agent.value(batch["next_obs"], obs[:, :0])[0]  # [B], V before this step's update
-    v_loss, advantage = value_loss(agent, obs, q_target, args)
-    agent.value_optimizer.zero_grad(set_to_none=True)
-    v_loss.backward()
-    agent.value_optimizer.step()
+        next_v = agent.value(batch["next_obs"], batch["obs"][:, :0])[0]  # [B]
+    v_loss, q_target_mean = value_loss(agent, batch, args)
     critic_loss = q_loss(agent, batch, next_v, args)
-    agent.critic_optimizer.zero_grad(set_to_none=True)
-    critic_loss.backward()
-    agent.critic_optimizer.step()
-    kl_weight = torch.zeros((), device=obs.device) if kl_weight is None else kl_weight
-    awr_loss, weights, policy = actor_loss(agent, batch, advantage, args)
-    kl = offline_policy_kl(policy, obs, offline_actor)
+    kl_weight = torch.zeros((), device=next_v.device) if kl_weight is None else kl_weight
+    awr_loss, weights, policy = actor_loss(agent, batch, args)
+    kl = offline_policy_kl(policy, batch["obs"], offline_actor)
     policy_loss = awr_loss + kl_weight * kl  # beta_t KL(pi || pi_off): 0 in plain IQL
-    agent.actor_optimizer.zero_grad(set_to_none=True)
-    policy_loss.backward()
-    agent.actor_optimizer.step()
-
-    with torch.no_grad():
-        target_params, params = list(agent.target_critic.parameters()), list(agent.critic.parameters())
-        torch._foreach_lerp_(target_params, params, args.tau)
+    optimizer_step(v_loss + critic_loss + policy_loss, [agent.value_optimizer, agent.critic_optimizer, agent.actor_optimizer])
+    soft_update(agent, args.tau)
     return {
         "losses/value": v_loss.detach(), "losses/critic_td": critic_loss.detach(), "losses/actor": policy_loss.detach(),
-        "losses/q_data": q_target.mean(), "charts/awr_weight": weights.mean(), "anchor/kl": kl.detach(),
+        "losses/q_data": q_target_mean, "charts/awr_weight": weights.mean(), "anchor/kl": kl.detach(),
         "anchor/beta": kl_weight.detach(),
     }
 
@@ -695,16 +723,19 @@ def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
 
 def agent_state(agent: Agent) -> dict:
     state = {k: m.state_dict() for k, m in agent.modules().items()}
-    state["log_temperature"] = agent.log_temperature.detach().cpu()
+    state["temperature_param"] = agent.temperature_param.detach().cpu()
     state["cql_multiplier_param"] = agent.cql_multiplier_param.detach().cpu()
     return state
 
 
 def load_agent_state(agent: Agent, state: dict) -> None:
+    if "temperature_param" not in state:
+        raise SystemExit("a checkpoint written before the agent followed WSRL's (a critic head shared by the members, "
+                         "a softplus temperature): start it again with this version")
     for k, m in agent.modules().items():
         m.load_state_dict(state[k])
     with torch.no_grad():
-        agent.log_temperature.copy_(state["log_temperature"])
+        agent.temperature_param.copy_(state["temperature_param"])
         agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
 
 
@@ -731,9 +762,9 @@ def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
         made_by = f"{checkpoint['algo']}.py" if "algo" in checkpoint else "an algos/ file older than the 'algo' entry"
         raise SystemExit(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining "
                          f"of {' or '.join(f'{a}.py' for a in starts_from)}: pass an offline.pt of one of them")
-    if "cql_multiplier_param" not in checkpoint["agent"]:
-        raise SystemExit(f"--load-offline {path}: written before the losses followed the thesis's code (WSRL's loss "
-                         "means, max-target backup, std and init): pretrain again with this version")
+    if "temperature_param" not in checkpoint["agent"]:
+        raise SystemExit(f"--load-offline {path}: written before the agent followed the thesis's code (WSRL's critic "
+                         "head shared by the members, softplus temperature, update order): pretrain again with this version")
     return checkpoint
 
 
@@ -905,10 +936,11 @@ class CriticDiagnostics:
                         self.run_dir / "diagnostics" / f"step_{step}.pt")
 
 
-def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest):
-    """update(agent, batch, *rest), and with --diagnostics the Q-update volatility it causes on its batch."""
+def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest,
+              **keywords):
+    """update(agent, batch, *rest, **keywords), and with --diagnostics the Q-update volatility it causes on its batch."""
     q_before = diagnostics.before(agent, batch) if diagnostics else None
-    losses = update(agent, batch, *rest)
+    losses = update(agent, batch, *rest, **keywords)
     if diagnostics:
         diagnostics.after(agent, batch, q_before)
     return losses

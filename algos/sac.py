@@ -74,7 +74,8 @@ class Args:
     batch_size: int = 256
     """transitions per gradient step"""
     utd: int = 1
-    """gradient steps per online env step (update-to-data ratio)"""
+    """critic steps per online env step (update-to-data ratio); above 1 as WSRL's update_high_utd: one batch of utd x
+    --batch-size split into utd minibatches, a critic step on each, then one actor step on the whole batch"""
     warmup_steps: int = 5_000
     """online steps of uniform random actions before the first update (SAC's random warm-up; as long as ANCHOR's)"""
     gamma: float = 0.99
@@ -125,13 +126,20 @@ class Args:
     """with --diagnostics: online steps between actor + critic snapshots (diagnostics/step_{t}.pt)"""
     snapshot_until: int = 30_000
     """with --diagnostics: the last online step with a snapshot (the thesis's first 30K; final.pt is the last)"""
+    # SAC SPECIFIC
+    max_target_backup: bool = False
+    """TD target: max over --backup-n-actions next actions of the min over 2 target members (antmaze, as WSRL's
+    antmaze_wsrl config; adroit and kitchen one next action)"""
+    backup_n_actions: int = 10
+    """next actions per state with --max-target-backup (WSRL's n_actions)"""
 
 
 # Protocol §5 per domain, as the CQL family's less what SAC has no use for (the offline phase, the CQL term), so that
 # SAC runs on the same architecture and schedule; the pointmaze preset is a project choice that is fast on 2 CPU cores.
 PRESETS = {
     "antmaze": dict(online_steps=400_000, batch_size=512, num_critics=10, critic_hidden=(256, 256, 256, 256),
-                    actor_hidden=(256, 256), std_parameterization="uniform", kernel_scale_final=1e-2, eval_every=5_000,
+                    actor_hidden=(256, 256), std_parameterization="uniform", kernel_scale_final=1e-2,
+                    max_target_backup=True, eval_every=5_000,
                     eval_episodes=20, log_every=5_000, checkpoint_every=50_000),
     "adroit": dict(online_steps=400_000, batch_size=512, num_critics=10, critic_hidden=(512, 512, 512),
                    actor_hidden=(512, 512), kernel_scale_final=1e-2, eval_every=5_000, eval_episodes=20, log_every=5_000,
@@ -141,8 +149,7 @@ PRESETS = {
                     checkpoint_every=50_000),
     "pointmaze": dict(),  # the Args defaults above
 }
-TASK_PRESETS = {
-    "door-binary": dict(utd=16),  # the WSRL setting the thesis kept (Table C.1)
+TASK_PRESETS = {  # door-binary: UTD 1, finetune.py's default (WSRL has no SAC launcher; Table C.1's 16 is ANCHOR's)
     "pointmaze-medium": dict(online_steps=12_000, tau=0.005, maze_goal=(4, 4)),  # the CQL family's mid-distance pair
     "pointmaze-large": dict(online_steps=30_000, tau=0.005),
 }
@@ -162,6 +169,7 @@ FLAG_DOMAINS = {  # what each numeric flag accepts (DOMAIN_TESTS); check_flags r
     "num_critics": "int >= 2", "critic_hidden": "int >= 1", "actor_hidden": "int >= 1", "kernel_scale_final": "> 0",
     "eval_every": "int >= 1", "eval_episodes": "int >= 1", "eval_envs": "int >= 0", "log_every": "int >= 1",
     "checkpoint_every": "int >= 1", "snapshot_every": "int >= 1", "snapshot_until": "int >= 0",
+    "backup_n_actions": "int >= 1",
 }
 DOMAIN_TESTS = {  # domain: (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
@@ -194,9 +202,9 @@ def check_flags(args: Args) -> None:
     if args.online_steps and args.warmup_steps > args.online_steps:
         refuse(f"--warmup-steps {args.warmup_steps} exceeds --online-steps {args.online_steps}: no online update would "
                "run (equal: a run that only collects and evaluates)")
-    if args.warmup_steps < args.online_steps < args.batch_size:
-        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size}: no online update would run "
-               "(updates start once the online buffer holds a batch)")
+    if args.warmup_steps < args.online_steps < args.batch_size * args.utd:
+        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size} x --utd {args.utd}: no online "
+               "update would run (updates start once the online buffer holds a batch)")
 
 
 def resolve_args(argv: list[str] | None = None) -> Args:
@@ -241,6 +249,7 @@ def torch_device(args: Args) -> torch.device:
 
 # ---- networks ----
 LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's std clip (wsrl/networks/actor_critic_nets.py)
+LAYERNORM_EPS = 1e-6  # flax's LayerNorm (torch's default 1e-5 shifts the small-init last hidden layer's output)
 
 
 def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> None:
@@ -261,7 +270,8 @@ class Actor(nn.Module):
         super().__init__()
         layers, d = [], obs_dim
         for h in hidden:
-            layers += [nn.Linear(d, h), nn.LayerNorm(h), nn.ReLU()] if layernorm else [nn.Linear(d, h), nn.ReLU()]
+            norm = [nn.LayerNorm(h, eps=LAYERNORM_EPS)] if layernorm else []
+            layers += [nn.Linear(d, h), *norm, nn.ReLU()]
             d = h
         if kernel_scale_final is not None and hidden:
             last_hidden = layers[-3] if layernorm else layers[-2]
@@ -299,13 +309,15 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """num_critics Q-networks on concat(s, a) held as stacked weights: one batched matmul per layer.
-    Hidden layers: LayerNorm with a per-member scale and shift (unless layernorm=False), then ReLU."""
+    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked weights (one
+    batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless layernorm=False) and ReLU;
+    the output layer is one for all members, as in WSRL, whose ensemblize vmaps only the hidden MLP and whose
+    Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True,
                  kernel_scale_final: float | None = None):
         super().__init__()
-        sizes = (in_dim, *hidden, 1)
+        sizes = (in_dim, *hidden)
         self.num_critics = num_critics
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -314,9 +326,10 @@ class CriticEnsemble(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
         if kernel_scale_final is not None and hidden:
-            small_orthogonal_(self.weights[-2], self.biases[-2], kernel_scale_final)
+            small_orthogonal_(self.weights[-1], self.biases[-1], kernel_scale_final)
         self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
         self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
+        self.head = nn.Linear(sizes[-1], 1)  # shared by all members
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
@@ -327,18 +340,19 @@ class CriticEnsemble(nn.Module):
         params = [list(p) for p in (self.weights, self.biases, self.norm_scales, self.norm_shifts)]
         if members is not None:
             params = [[p[members] for p in group] for group in params]
+        head = [self.head.weight, self.head.bias]
         if detach_params:
-            params = [[p.detach() for p in group] for group in params]
+            params, head = [[p.detach() for p in group] for group in params], [p.detach() for p in head]
         weights, biases, scales, shifts = params
         x = torch.cat([obs, action], -1)
-        x = x.unsqueeze(0).expand(weights[0].shape[0], *x.shape)  # [M, N, in]
+        x = x.unsqueeze(0).expand(len(self.weights[0]) if members is None else len(members), *x.shape)  # [M, N, in]
         for k, (w, b) in enumerate(zip(weights, biases)):
-            x = torch.baddbmm(b, x, w)  # [M, N, out]
+            x = torch.baddbmm(b, x, w)  # [M, N, hidden]
             if k < len(scales):
-                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:]), scales[k]).relu_()
-            elif k < len(weights) - 1:  # a hidden layer without LayerNorm
+                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:], eps=LAYERNORM_EPS), scales[k]).relu_()
+            else:  # a hidden layer without LayerNorm
                 x = x.relu_()
-        return x.squeeze(-1)
+        return F.linear(x, *head).squeeze(-1)
 
     def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
                         members: torch.Tensor | None = None) -> torch.Tensor:
@@ -353,7 +367,7 @@ class Agent:
     actor: Actor
     critic: CriticEnsemble
     target_critic: CriticEnsemble
-    log_temperature: torch.Tensor  # learnable log of the entropy temperature
+    temperature_param: torch.Tensor  # softplus of it: the entropy temperature (WSRL's GeqLagrangeMultiplier)
     actor_optimizer: torch.optim.Optimizer
     critic_optimizer: torch.optim.Optimizer
     temperature_optimizer: torch.optim.Optimizer
@@ -372,48 +386,44 @@ def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> 
                              for _ in range(2))
     target_critic.load_state_dict(critic.state_dict())
     target_critic.requires_grad_(False)
-    log_temperature = torch.tensor(math.log(args.init_temperature), device=device, requires_grad=True)
+    # softplus^-1 of the initial temperature: WSRL's temperature_init under its softplus parameterisation
+    temperature_param = torch.tensor(math.log(math.expm1(args.init_temperature)), device=device, requires_grad=True)
     # a CUDA graph replays the optimiser step too: Adam must then keep its step count on the device
     capturable = device.type == "cuda" and args.compile and args.compile_mode == "reduce-overhead"
     return Agent(
-        actor, critic, target_critic, log_temperature,
+        actor, critic, target_critic, temperature_param,
         torch.optim.Adam(actor.parameters(), lr=args.actor_lr, foreach=True, capturable=capturable),
         torch.optim.Adam(critic.parameters(), lr=args.critic_lr, foreach=True, capturable=capturable),
-        torch.optim.Adam([log_temperature], lr=args.temperature_lr, capturable=capturable),
+        torch.optim.Adam([temperature_param], lr=args.temperature_lr, capturable=capturable),
     )
 
 
 # ---- algorithm ----
+# An update follows WSRL's (wsrl/agents/sac.py, cql.py, common/common.py): each loss draws its own random numbers
+# and every gradient is taken at the parameters before the update; online at --utd > 1, one batch of utd minibatches
+# takes utd critic steps, then actor, temperature and multiplier take one step on the whole batch.
 def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
-    """k distinct members drawn at random; None (all members, nothing drawn) when k >= num_critics: the losses
-    that use them are symmetric in the members, and a draw left unused would put --compile on another random stream."""
-    return torch.randperm(num_critics, device=device)[:k] if k < num_critics else None
+    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None (all
+    members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
+    return torch.randint(num_critics, (k,), device=device) if k < num_critics else None
 
 
-def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, next_actions: torch.Tensor,
-            args: Args) -> torch.Tensor:
-    """Squared TD error of every member against r + gamma (1 - d) min over 2 random target members.
+def backup_actions(args: Args) -> int:
+    """Policy samples per next state in the TD target and the temperature's entropy estimate: --backup-n-actions with
+    the max-target backup (WSRL's antmaze SAC), else one (WSRL's _compute_next_actions)."""
+    return args.backup_n_actions if args.max_target_backup else 1
 
-    q_data [E, B]; next_actions [B, n, A] sampled at s' (n > 1 with max-target backup). No entropy in
-    the target (protocol §5).
-    """
+
+def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, args: Args) -> torch.Tensor:
+    """Squared TD error of every member (q_data [E, B]) against r + gamma (1 - d) min over 2 random target members, at
+    policy samples of its own at s' (the max over them: the max-target backup). No entropy in the target (protocol §5)."""
     with torch.no_grad():
+        next_actions = agent.actor.sample(batch["next_obs"], backup_actions(args))[0]  # [B, n, A]
         members = random_members(args.num_critics, 2, q_data.device)
         next_q = agent.target_critic.forward_actions(batch["next_obs"], next_actions, members)  # [2, B, n]
         next_q = next_q.min(0).values.max(-1).values  # [B]
         target = batch["rewards"] + args.gamma * (1.0 - batch["terminals"]) * next_q  # [B]
     return (q_data - target).pow(2).mean()  # the mean over members and batch, as WSRL's critic_loss_fn
-
-
-def actor_loss(agent: Agent, obs: torch.Tensor, temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """SAC actor loss against the min over all members; returns the loss and the log-probs [B]."""
-    actions, log_prob = agent.actor.sample(obs)
-    q = agent.critic(obs, actions, detach_params=True).min(0).values  # [B]
-    return (temperature * log_prob - q).mean(), log_prob
-
-
-def temperature_loss(agent: Agent, log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
-    return -(agent.log_temperature.exp() * (log_prob.detach() + target_entropy)).mean()
 
 
 def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor,
@@ -431,36 +441,83 @@ def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs:
     return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
 
 
-def update_step(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> dict[str, torch.Tensor]:
-    """One gradient step of critic, actor and temperature; returns detached losses (no host sync)."""
-    obs = batch["obs"]
-    act_dim = batch["actions"].shape[-1]
-    with torch.no_grad():  # one policy sample at s' for the TD target
-        next_actions = agent.actor.sample(batch["next_obs"], 1)[0]  # [B, 1, A]
-    q_data = agent.critic(obs, batch["actions"])  # [E, B]
-    critic_td = td_loss(agent, batch, q_data, next_actions, args)
-    agent.critic_optimizer.zero_grad(set_to_none=True)
-    critic_td.backward()
-    agent.critic_optimizer.step()
+def actor_loss(agent: Agent, obs: torch.Tensor, temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """SAC actor loss against the min over all members; also the log-probs [B] and what else to log (nothing)."""
+    actions, log_prob = agent.actor.sample(obs)
+    q = agent.critic(obs, actions, detach_params=True).min(0).values  # [B]
+    return (temperature * log_prob - q).mean(), log_prob, {}
 
-    temperature = agent.log_temperature.exp().detach()
-    policy_loss, log_prob = actor_loss(agent, obs, temperature)
-    agent.actor_optimizer.zero_grad(set_to_none=True)
-    policy_loss.backward()
-    agent.actor_optimizer.step()
-    alpha_loss = temperature_loss(agent, log_prob, -float(act_dim))
-    agent.temperature_optimizer.zero_grad(set_to_none=True)
-    alpha_loss.backward()
-    agent.temperature_optimizer.step()
 
+def temperature_loss(agent: Agent, next_obs: torch.Tensor, num_samples: int, target_entropy: float) -> torch.Tensor:
+    """WSRL's temperature_loss_fn: softplus(param) (H - target entropy), H estimated from policy samples of its own
+    at s' (as many per state as the TD target takes)."""
     with torch.no_grad():
-        target_params, params = list(agent.target_critic.parameters()), list(agent.critic.parameters())
-        torch._foreach_lerp_(target_params, params, args.tau)
-    return {
-        "losses/critic_td": critic_td.detach(),
-        "losses/actor": policy_loss.detach(), "losses/temperature": alpha_loss.detach(), "losses/q_data": q_data.detach().mean(),
-        "charts/temperature": temperature, "charts/entropy": -log_prob.detach().mean(),
-    }
+        log_prob = agent.actor.sample(next_obs, num_samples)[1]  # [B, n]
+    return F.softplus(agent.temperature_param) * (-log_prob.mean() - target_entropy)
+
+
+def critic_objective(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The critic's loss, TD alone; also its parts, detached."""
+    q_data = agent.critic(batch["obs"], batch["actions"])  # [E, B]
+    critic_td = td_loss(agent, batch, q_data, args)
+    return critic_td, {"losses/critic_td": critic_td.detach(), "losses/q_data": q_data.detach().mean()}
+
+
+def actor_objective(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The losses of actor and temperature, summed: each reaches its own parameters only."""
+    temperature = F.softplus(agent.temperature_param).detach()
+    policy_loss, log_prob, logs = actor_loss(agent, batch["obs"], temperature)
+    alpha_loss = temperature_loss(agent, batch["next_obs"], backup_actions(args), -float(batch["actions"].shape[-1]))
+    return policy_loss + alpha_loss, {"losses/actor": policy_loss.detach(), "losses/temperature": alpha_loss.detach(),
+                                      "charts/temperature": temperature, "charts/entropy": -log_prob.detach().mean(), **logs}
+
+
+def optimizer_step(loss: torch.Tensor, optimizers: list[torch.optim.Optimizer],
+                   idle: tuple[torch.optim.Optimizer, ...] = ()) -> None:
+    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's agent
+    does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves them."""
+    for optimizer in (*optimizers, *idle):
+        optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    for optimizer in optimizers:
+        optimizer.step()
+    for optimizer in idle:
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                p.grad = torch.zeros_like(p)
+        optimizer.step()
+
+
+def soft_update(agent: Agent, tau: float) -> None:
+    with torch.no_grad():
+        torch._foreach_lerp_(list(agent.target_critic.parameters()), list(agent.critic.parameters()), tau)
+
+
+def update_step(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> dict[str, torch.Tensor]:
+    """One update of every network, as WSRL's update: all losses at the parameters before it (the actor's loss sees
+    the critic before its step), then the target's soft update. Returns detached losses (no host sync)."""
+    critic_loss, critic_logs = critic_objective(agent, batch, args)
+    others_loss, others_logs = actor_objective(agent, batch, args)
+    optimizer_step(critic_loss + others_loss, [agent.critic_optimizer, agent.actor_optimizer, agent.temperature_optimizer])
+    soft_update(agent, args.tau)
+    return {**critic_logs, **others_logs}
+
+
+def high_utd_update_step(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> dict[str, torch.Tensor]:
+    """One env step at --utd > 1, as WSRL's update_high_utd: the batch [utd * b] in utd disjoint minibatches, each a
+    critic step and target update, then one step of actor and temperature on the whole batch; the optimizers a step
+    leaves out step on zero gradients, as in WSRL. Returns detached losses, the critic's averaged over the minibatches."""
+    minibatches = {name: column.view(args.utd, -1, *column.shape[1:]) for name, column in batch.items()}  # [utd, b]
+    others = (agent.actor_optimizer, agent.temperature_optimizer)
+    critic_logs = []
+    for k in range(args.utd):
+        critic_loss, logs = critic_objective(agent, {name: column[k] for name, column in minibatches.items()}, args)
+        optimizer_step(critic_loss, [agent.critic_optimizer], others)
+        soft_update(agent, args.tau)
+        critic_logs.append(logs)
+    others_loss, others_logs = actor_objective(agent, batch, args)
+    optimizer_step(others_loss, list(others), (agent.critic_optimizer,))
+    return {**{k: torch.stack([logs[k] for logs in critic_logs]).mean() for k in critic_logs[0]}, **others_logs}
 
 
 # ---- replay and evaluation ----
@@ -551,15 +608,18 @@ def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
 
 def agent_state(agent: Agent) -> dict:
     state = {k: m.state_dict() for k, m in agent.modules().items()}
-    state["log_temperature"] = agent.log_temperature.detach().cpu()
+    state["temperature_param"] = agent.temperature_param.detach().cpu()
     return state
 
 
 def load_agent_state(agent: Agent, state: dict) -> None:
+    if "temperature_param" not in state:
+        raise SystemExit("a checkpoint written before the agent followed WSRL's (a critic head shared by the members, "
+                         "a softplus temperature): start it again with this version")
     for k, m in agent.modules().items():
         m.load_state_dict(state[k])
     with torch.no_grad():
-        agent.log_temperature.copy_(state["log_temperature"])
+        agent.temperature_param.copy_(state["temperature_param"])
 
 
 def read_checkpoint(path: Path | str, flag: str) -> dict:
@@ -707,10 +767,11 @@ class CriticDiagnostics:
                         self.run_dir / "diagnostics" / f"step_{step}.pt")
 
 
-def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest):
-    """update(agent, batch, *rest), and with --diagnostics the Q-update volatility it causes on its batch."""
+def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest,
+              **keywords):
+    """update(agent, batch, *rest, **keywords), and with --diagnostics the Q-update volatility it causes on its batch."""
     q_before = diagnostics.before(agent, batch) if diagnostics else None
-    losses = update(agent, batch, *rest)
+    losses = update(agent, batch, *rest, **keywords)
     if diagnostics:
         diagnostics.after(agent, batch, q_before)
     return losses
@@ -808,7 +869,9 @@ def main(args: Args) -> Path:
 
     # agent, and the run's state: new, from --load-offline, or where --resume left off
     agent = make_agent(args, obs_dim, act_dim, device)
-    update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
+    # at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
+    update_function = update_step if args.utd == 1 else high_utd_update_step
+    update = torch.compile(update_function, mode=args.compile_mode) if args.compile else update_function
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
     expected = architecture(args, obs_dim, act_dim)
     state = restore_or_start(args, run_dir, agent, online_buffer, device)
@@ -846,11 +909,10 @@ def main(args: Args) -> Path:
         next_action = (behaviour_action(step, obs) if args.act_before_update and step < args.online_steps
                        and not (terminated or truncated) else None)
         # no update before the online buffer holds a batch (WSRL's finetune.py), from a zero warm-up too
-        if step > args.warmup_steps and online_buffer.size >= args.batch_size:
-            for _ in range(args.utd):
-                batch = online_buffer.sample(args.batch_size)
-                losses = diagnosed(diagnostics, update, agent, batch, args)
-                guard.update(losses, "online", step)
+        if step > args.warmup_steps and online_buffer.size >= args.batch_size * args.utd:
+            batch = online_buffer.sample(args.batch_size * args.utd)  # utd minibatches at --utd > 1
+            losses = diagnosed(diagnostics, update, agent, batch, args)
+            guard.update(losses, "online", step)
             updates_since_log += args.utd
         if step % args.log_every == 0:
             guard.check("online", step)

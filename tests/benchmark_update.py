@@ -63,12 +63,12 @@ def matmul_shapes(args, obs_dim: int, act_dim: int, alpha: float) -> list[tuple[
     return shapes
 
 
-def online_extras(module, agent, device) -> tuple:
-    """What the file's online update takes after (agent, batch, alpha_on, args): anchor.py's pi_off and KL weight
-    (a copy of the actor and beta 1: the KL term's cost is the same at any beta_t > 0)."""
+def online_extras(module, agent, device) -> dict:
+    """The actor terms the file's online update takes after (agent, batch, alpha_on, args): anchor.py's pi_off and KL
+    weight (a copy of the actor and beta 1: the KL term's cost is the same at any beta_t > 0)."""
     if module.ALGO == "anchor":
-        return copy.deepcopy(agent.actor).requires_grad_(False), torch.ones((), device=device)
-    return ()
+        return dict(offline_actor=copy.deepcopy(agent.actor).requires_grad_(False), kl_weight=torch.ones((), device=device))
+    return {}
 
 
 def online_update(module, args, obs_dim: int, act_dim: int, device, mode: str):
@@ -88,7 +88,7 @@ def online_update(module, args, obs_dim: int, act_dim: int, device, mode: str):
     extras = online_extras(module, agent, device)
 
     def learn():
-        update(agent, buffer.sample(args.batch_size), args.alpha_on, args, *extras)
+        update(agent, buffer.sample(args.batch_size), args.alpha_on, args, **extras)
 
     return agent, learn
 

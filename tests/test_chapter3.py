@@ -38,27 +38,26 @@ def test_layernorm_flags_remove_the_norms_and_are_part_of_the_architecture(tmp_p
     assert any(isinstance(m, torch.nn.LayerNorm) for m in with_ln.actor.modules())
     assert not any(isinstance(m, torch.nn.LayerNorm) for m in without.actor.modules())
     assert len(with_ln.critic.norm_scales) == 2 and len(without.critic.norm_scales) == 0
-    # without LayerNorm each member is a plain ReLU MLP
+    # without LayerNorm each member is a plain ReLU MLP, under the output layer the members share (WSRL's)
     c = without.critic
     obs, act = torch.randn(5, 4), torch.randn(5, 2)
     x = torch.cat([obs, act], -1)
     for member in range(2):
         h = x
-        for k, (w, b) in enumerate(zip(c.weights, c.biases)):
-            h = h @ w[member] + b[member]
-            h = h.relu() if k < 2 else h
-        torch.testing.assert_close(c(obs, act)[member], h.squeeze(-1))
+        for w, b in zip(c.weights, c.biases):
+            h = (h @ w[member] + b[member]).relu()
+        torch.testing.assert_close(c(obs, act)[member], (h @ c.head.weight.T + c.head.bias).squeeze(-1))
     args = tiny_agent(critic_layernorm=False)[0]
     arch = cql.architecture(args, 4, 2)
     assert arch["critic_layernorm"] is False and arch["actor_layernorm"] is True
     # an offline.pt with LayerNorm does not load into a run without; one without the entry is refused, naming it
     path = tmp_path / "offline.pt"
-    torch.save({"agent": {"cql_multiplier_param": None}, "algo": "cql",
+    torch.save({"agent": {"temperature_param": None}, "algo": "cql",
                 "architecture": cql.architecture(tiny_agent()[0], 4, 2)}, path)
     with pytest.raises(SystemExit, match="critic_layernorm: checkpoint True, this run False"):
         cql.check_architecture(cql.load_offline_checkpoint(str(path), cql.STARTS_FROM), str(path), arch)
     old = {k: v for k, v in cql.architecture(tiny_agent()[0], 4, 2).items() if not k.endswith("layernorm")}
-    torch.save({"agent": {"cql_multiplier_param": None}, "algo": "cql", "architecture": old}, path)
+    torch.save({"agent": {"temperature_param": None}, "algo": "cql", "architecture": old}, path)
     with pytest.raises(SystemExit, match="critic_layernorm: checkpoint None, this run True"):
         cql.check_architecture(cql.load_offline_checkpoint(str(path), cql.STARTS_FROM), str(path),
                                cql.architecture(tiny_agent()[0], 4, 2))
@@ -150,7 +149,7 @@ def test_volatility_is_zero_for_a_still_critic_and_matches_a_hand_computation(tm
     for c in (0.5, -2.0):  # shift every member's output by c: the ensemble-mean Q moves by exactly c
         before = d.before(agent, batch)
         with torch.no_grad():
-            agent.critic.biases[-1].add_(c)
+            agent.critic.head.bias.add_(c)
         d.after(agent, batch, before)
         changes.append(c * c)
     sink.scalars(d.log(agent, 3), 3)

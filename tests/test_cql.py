@@ -169,7 +169,7 @@ def test_args_presets_and_flags():
     antmaze = cql.resolve_args(["--env=antmaze-large-diverse", "--alpha-off", "2"])
     assert antmaze.cql_lagrange and antmaze.max_target_backup and antmaze.critic_hidden == (256,) * 4
     assert antmaze.alpha_off == 2.0
-    assert cql.resolve_args(["--env", "door-binary"]).utd == 16
+    assert cql.resolve_args(["--env", "door-binary"]).utd == 1  # WSRL's CQL launcher; Table C.1's 16 is ANCHOR's
     with pytest.raises(SystemExit, match="valid tasks"):
         cql.resolve_args(["--env", "nope"])
 
@@ -214,13 +214,17 @@ def test_compiled_update_gives_the_eager_losses(num_critics, hidden):
 
 
 def test_random_members():
+    """2 of 10 drawn with replacement, as WSRL's jax.random.randint: the same member twice in about 1 draw of 10."""
     torch.manual_seed(0)
-    two_of_ten = cql.random_members(10, 2, torch.device("cpu"))
-    assert two_of_ten.shape == (2,) and len(set(two_of_ten.tolist())) == 2
+    draws = [cql.random_members(10, 2, torch.device("cpu")) for _ in range(2000)]
+    assert all(d.shape == (2,) and 0 <= int(d.min()) and int(d.max()) < 10 for d in draws)
+    assert 0.07 < sum(int(d[0]) == int(d[1]) for d in draws) / 2000 < 0.13
+    torch.manual_seed(0)
+    cql.random_members(10, 2, torch.device("cpu"))
     assert cql.random_members(2, 2, torch.device("cpu")) is None  # all members: no index for inductor to trip on
     after = torch.rand(1)
     torch.manual_seed(0)
-    torch.randperm(10)
+    torch.randint(10, (2,))
     assert torch.equal(after, torch.rand(1))  # and nothing drawn for them
 
 

@@ -32,18 +32,18 @@ BASE = {"anchor": "cql", "calql": "cql", "wsrl": "calql", "porl": "cql", "sac": 
 # The top-level definitions a file owns, which may differ from its base file's; every other definition it shares
 # with its base is byte-identical, and so is every definition two files share that neither owns.
 OWN = {
-    "anchor": {"ALGO", "Args", "TASK_PRESETS", "FLAG_DOMAINS", "preset", "actor_loss", "update_step", "main"},
-    "calql": {"ALGO", "Args", "preset", "cql_gap", "update_step", "ReplayBuffer", "main"},
-    "wsrl": {"ALGO", "Args", "STARTS_FROM", "preset", "FLAG_DOMAINS", "check_flags", "update_step", "main"},
-    "porl": {"ALGO", "Args", "preset", "FLAG_DOMAINS", "check_flags", "update_step", "main"},
-    # no offline phase, no CQL multiplier, no offline data in the buffer
-    "sac": {"ALGO", "Args", "PRESETS", "TASK_PRESETS", "preset", "FLAG_DOMAINS", "Agent", "make_agent", "update_step",
-            "ReplayBuffer", "agent_state", "load_agent_state", "restore_or_start", "main"},
+    "anchor": {"ALGO", "Args", "TASK_PRESETS", "FLAG_DOMAINS", "preset", "actor_loss", "main"},
+    "calql": {"ALGO", "Args", "preset", "cql_gap", "ReplayBuffer", "main"},
+    "wsrl": {"ALGO", "Args", "STARTS_FROM", "preset", "FLAG_DOMAINS", "check_flags", "main"},
+    "porl": {"ALGO", "Args", "preset", "FLAG_DOMAINS", "check_flags", "main"},
+    # no offline phase, no CQL term or multiplier, no offline data in the buffer
+    "sac": {"ALGO", "Args", "PRESETS", "TASK_PRESETS", "preset", "FLAG_DOMAINS", "Agent", "make_agent", "backup_actions",
+            "critic_objective", "actor_objective", "update_step", "high_utd_update_step", "ReplayBuffer", "agent_state",
+            "load_agent_state", "restore_or_start", "main"},
     # the IQL losses; its optional KL term (thesis §5.4) is anchor.py's on IQL's Gaussian actor
     "iql": {"ALGO", "Args", "PRESETS", "STARTS_FROM", "preset", "FLAG_DOMAINS", "actor_loss", "update_step",
             "gaussian_kl", "kl_weight_schedule", "main"},
 }
-
 
 def definitions(algo):
     """Top-level functions, classes and constants of algos/{algo}.py: name -> source, and the names it reads."""
@@ -93,12 +93,13 @@ def test_no_file_defines_what_it_never_uses(algo):
 
 
 # sac.py's diff is mostly deletions (the CQL term, the offline phase, the Chapter 3 controls that need one):
-# its additions (its own preset table, the domains of its flags) are held to 55 lines. iql.py lacks the critic-shift
+# its additions (its own preset table, the domains of its flags, its update without the CQL term in WSRL's plain and
+# high-UTD forms) are held to 100 lines. iql.py lacks the critic-shift
 # penalty and the CQL term (thesis §3.3 is CQL's) and has WSRL's IQL settings in its own preset table; wsrl.py its
 # online backup flag; each file the domains of its own flags.
 @pytest.mark.parametrize("base,other,limit,added_limit", [("cql", "anchor", 120, 120), ("cql", "calql", 160, 160),
-                                                          ("cql", "sac", 380, 70), ("calql", "wsrl", 135, 135),
-                                                          ("cql", "porl", 130, 130), ("cql", "iql", 345, 345)])
+                                                          ("cql", "sac", 440, 100), ("calql", "wsrl", 135, 135),
+                                                          ("cql", "porl", 130, 130), ("cql", "iql", 460, 345)])
 def test_diff_against_the_base_file_stays_small(base, other, limit, added_limit):
     out = subprocess.run(["diff", str(ALGOS / f"{base}.py"), str(ALGOS / f"{other}.py")], capture_output=True,
                          text=True).stdout
@@ -317,24 +318,32 @@ class FakeCritic:
         return q
 
 
+class FakeActor:
+    """Policy samples of zeros, with log-probs 0."""
+
+    def sample(self, obs, num_samples):
+        return torch.zeros(len(obs), num_samples, 3), torch.zeros(len(obs), num_samples)
+
+
 def test_calql_bound_touches_only_policy_actions():
     n, batch_size, act_dim = 2, 4, 3
     args = dataclasses.replace(calql.preset("pointmaze-umaze"), num_critics=2, cql_n_actions=n, cql_importance_sample=False)
     critic = FakeCritic()
     critic.n = n
-    agent = type("A", (), {"critic": critic})()
-    batch = {"obs": torch.zeros(batch_size, 5), "mc_returns": torch.full((batch_size,), 50.0)}
-    current = (torch.zeros(batch_size, n, act_dim), torch.zeros(batch_size, n))
+    agent = type("A", (), {"critic": critic, "actor": FakeActor()})()
+    batch = {"obs": torch.zeros(batch_size, 5), "next_obs": torch.zeros(batch_size, 5),
+             "actions": torch.zeros(batch_size, act_dim), "mc_returns": torch.full((batch_size,), 50.0)}
     q_data = torch.zeros(2, batch_size)
-    gap, bound_rate = calql.cql_gap(agent, batch, q_data, current, current, args)
-    # logits: uniform 0 (x n, untouched), data 0, current and next max(-100, 50) = 50 (x 2n)
-    expected = torch.logsumexp(torch.tensor([0.0] * (n + 1) + [50.0] * (2 * n)), 0)
+    gap, logs = calql.cql_gap(agent, batch, q_data, args)
+    # logits: uniform 0 (x n, untouched), data 0, current and next max(-100, 50) = 50 (x 2n), less log(3n + 1) (WSRL's)
+    expected = torch.logsumexp(torch.tensor([0.0] * (n + 1) + [50.0] * (2 * n)), 0) - math.log(3 * n + 1)
     assert torch.allclose(gap, expected.expand(2), atol=1e-5)
-    assert float(bound_rate) == 1.0
+    assert float(logs["losses/calql_bound_rate"]) == pytest.approx(2 / 3)  # of all 3n samples, as WSRL's
     batch["mc_returns"] = torch.full((batch_size,), -500.0)  # below every Q: CQL unchanged
-    gap, bound_rate = calql.cql_gap(agent, batch, q_data, current, current, args)
-    assert torch.allclose(gap, torch.logsumexp(torch.tensor([0.0] * (n + 1) + [-100.0] * (2 * n)), 0).expand(2))
-    assert float(bound_rate) == 0.0
+    gap, logs = calql.cql_gap(agent, batch, q_data, args)
+    expected = torch.logsumexp(torch.tensor([0.0] * (n + 1) + [-100.0] * (2 * n)), 0) - math.log(3 * n + 1)
+    assert torch.allclose(gap, expected.expand(2))
+    assert float(logs["losses/calql_bound_rate"]) == 0.0
 
 
 def test_calql_online_buffer_holds_only_completed_episodes(pointmaze_data, tmp_path):
@@ -363,7 +372,7 @@ def test_calql_offline_checkpoint_restores_the_whole_agent(pointmaze_data, tmp_p
         for k, v in getattr(agent, part).state_dict().items():
             assert torch.equal(v, saved[part][k]), (part, k)
     assert not torch.equal(saved["critic"]["weights.0"], saved["target_critic"]["weights.0"])  # targets are their own
-    assert float(agent.log_temperature) == float(saved["log_temperature"]) != 0.0
+    assert float(agent.temperature_param) == float(saved["temperature_param"]) != math.log(math.e - 1)  # trained
     for name in ("actor_optimizer", "critic_optimizer", "temperature_optimizer"):
         state = getattr(agent, name).state_dict()["state"]
         assert state and all(torch.equal(state[k]["exp_avg"], saved[name]["state"][k]["exp_avg"]) for k in state)

@@ -79,20 +79,20 @@ def test_critic_loss_weighs_td_and_cql_as_the_wsrl_code_at_10_critics(monkeypatc
     batch = toy_batch()
     batch["terminals"] = torch.zeros(64)
     batch["rewards"] = torch.randn(64)
-    with torch.no_grad():
-        next_ = agent.actor.sample(batch["next_obs"], 3)
-        current = agent.actor.sample(batch["obs"], 3)
     params = list(agent.critic.parameters())
 
-    torch.manual_seed(5)  # the uniform actions of the CQL term
+    torch.manual_seed(5)  # the CQL term's own draws
     q_data = agent.critic(batch["obs"], batch["actions"])
-    gap = cql.cql_gap(agent, batch, q_data, current, next_, args)
-    penalty, multiplier_loss = cql.cql_penalty(agent, gap, args.alpha_off, args)
-    ours = flat_grads(cql.td_loss(agent, batch, q_data, next_[0], args) + penalty, params)
+    gap = cql.cql_gap(agent, batch, q_data, args)[0]
+    penalty = cql.cql_penalty(agent, gap, args.alpha_off, args)
+    torch.manual_seed(6)  # the TD target's own next-state samples
+    ours = flat_grads(cql.td_loss(agent, batch, q_data, args) + penalty, params)
 
     # WSRL's form, written out: TD as the mean over (10 members x batch), the CQL term over (2 drawn x batch)
+    torch.manual_seed(6)
     with torch.no_grad():
-        next_q = agent.target_critic.forward_actions(batch["next_obs"], next_[0], drawn).min(0).values.max(-1).values
+        next_actions = agent.actor.sample(batch["next_obs"], 3)[0]
+        next_q = agent.target_critic.forward_actions(batch["next_obs"], next_actions, drawn).min(0).values.max(-1).values
         target = batch["rewards"] + args.gamma * next_q
     td_per_member = (q_data - target).pow(2).mean(1)  # [10]
     weight = torch.nn.functional.softplus(torch.tensor(1.7)) if lagrange else args.alpha_off
@@ -102,8 +102,12 @@ def test_critic_loss_weighs_td_and_cql_as_the_wsrl_code_at_10_critics(monkeypatc
     c = float(ours @ reference / (reference @ reference))
     assert c > 0
     torch.testing.assert_close(ours, c * reference, rtol=1e-4, atol=1e-7)
-    if lagrange:  # lambda rises while the gap exceeds its target: WSRL's LeqLagrangeMultiplier
-        expected = -torch.nn.functional.softplus(agent.cql_multiplier_param) * (gap.detach().mean() - args.cql_target_gap)
+    if lagrange:  # lambda rises while the gap exceeds its target: WSRL's LeqLagrangeMultiplier, on a gap of its own draws
+        torch.manual_seed(7)
+        multiplier_loss = cql.multiplier_loss(agent, batch, args)
+        torch.manual_seed(7)
+        own_gap = cql.cql_gap(agent, batch, q_data.detach(), args)[0].detach()
+        expected = -torch.nn.functional.softplus(agent.cql_multiplier_param) * (own_gap.mean() - args.cql_target_gap)
         torch.testing.assert_close(multiplier_loss, expected)
 
 
@@ -153,13 +157,13 @@ def test_kernel_scale_final_makes_the_last_hidden_layers_small_and_orthogonal():
         first = [m for m in actor.trunk if isinstance(m, torch.nn.Linear)][0]
         assert first.weight.abs().max() > 10 * gain  # the other layers keep PyTorch's init
     critic = cql.CriticEnsemble(8, (16, 8), 3, kernel_scale_final=gain)
-    w = critic.weights[-2]  # [3, 16, 8]: each member's last hidden layer
+    w = critic.weights[-1]  # [3, 16, 8]: each member's last hidden layer (the output layer is the shared head)
     for member in range(3):
         torch.testing.assert_close(w[member].T @ w[member], gain ** 2 * torch.eye(8))
     assert not torch.allclose(w[0], w[1])  # drawn per member
-    assert torch.equal(critic.biases[-2], torch.zeros(3, 1, 8))
+    assert torch.equal(critic.biases[-1], torch.zeros(3, 1, 8))
     default = cql.CriticEnsemble(8, (16, 8), 3)
-    assert default.biases[-2].abs().max() > 0 and default.weights[-2].abs().max() > 10 * gain
+    assert default.biases[-1].abs().max() > 0 and default.weights[-1].abs().max() > 10 * gain
 
 
 @pytest.mark.parametrize("warmup,expected_online_updates", [(0, 120 - 32 + 1), (100, 20)])
@@ -168,9 +172,9 @@ def test_updates_start_at_the_first_full_batch(pointmaze_data, tmp_path, monkeyp
     calls = []
     original = cql.update_step
 
-    def spy(agent, batch, cql_alpha, args, critic_shift=None):
+    def spy(agent, batch, cql_alpha, args, critic_shift=None, **actor_terms):
         calls.append(cql_alpha)
-        return original(agent, batch, cql_alpha, args, critic_shift)
+        return original(agent, batch, cql_alpha, args, critic_shift, **actor_terms)
 
     monkeypatch.setattr(cql, "update_step", spy)
     cql.main(tiny_args(cql, tmp_path, online_steps=120, warmup_steps=warmup, alpha_on=0.5))
@@ -181,16 +185,17 @@ def test_porl_keeps_or_resets_the_pretrained_temperature():
     args = porl.Args(num_critics=2, critic_hidden=(8,), actor_hidden=(8,), init_temperature=1.0)
     pretrained = porl.make_agent(args, 3, 2, torch.device("cpu"))
     with torch.no_grad():
-        pretrained.log_temperature.fill_(math.log(0.02))
+        pretrained.temperature_param.fill_(math.log(math.expm1(0.02)))  # a temperature of 0.02
     kept = porl.keep_only_the_actor(pretrained, args, 3, 2, torch.device("cpu"))
-    assert torch.equal(kept.log_temperature, pretrained.log_temperature)
-    assert kept.log_temperature.requires_grad and kept.temperature_optimizer.param_groups[0]["params"][0] is kept.log_temperature
+    assert torch.equal(kept.temperature_param, pretrained.temperature_param)
+    assert kept.temperature_param.requires_grad
+    assert kept.temperature_optimizer.param_groups[0]["params"][0] is kept.temperature_param
     for k, v in pretrained.actor.state_dict().items():
         assert torch.equal(kept.actor.state_dict()[k], v)
     assert not torch.equal(kept.critic.weights[0], pretrained.critic.weights[0])  # a new critic
     reset = porl.keep_only_the_actor(pretrained, porl.Args(**{**vars(args), "keep_temperature": False}), 3, 2,
                                      torch.device("cpu"))
-    assert float(reset.log_temperature) == pytest.approx(0.0)
+    assert float(torch.nn.functional.softplus(reset.temperature_param)) == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("online_max", [False, True])
@@ -199,11 +204,10 @@ def test_wsrl_online_backup_draws_one_or_cql_n_actions_next_actions(monkeypatch,
                      online_max_target_backup=online_max)
     agent = wsrl.make_agent(args, 3, 2, torch.device("cpu"))
     drawn = []
-    original = wsrl.td_loss
-    monkeypatch.setattr(wsrl, "td_loss", lambda agent, batch, q, next_actions, a: drawn.append(next_actions.shape[1])
-                        or original(agent, batch, q, next_actions, a))
-    wsrl.online_update_step(agent, toy_batch(), args)
-    assert drawn == [3 if online_max else 1] * 2
+    original = wsrl.backup_actions
+    monkeypatch.setattr(wsrl, "backup_actions", lambda a: drawn.append(original(a)) or original(a))
+    wsrl.high_utd_update_step(agent, toy_batch(), 0.0, wsrl.online_settings(args))
+    assert drawn == [3 if online_max else 1] * 3  # the TD target of each of the 2 critic steps, the temperature's
 
 
 def test_every_file_takes_the_new_network_flags():

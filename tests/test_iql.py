@@ -35,18 +35,26 @@ def test_expectile_loss_is_half_the_squared_error_at_one_half_and_fits_the_max_n
     assert 9.0 < fitted[0.99] < 10.0, fitted  # toward the max of the targets
 
 
-def test_awr_weights_are_clipped_and_the_actor_loss_reaches_neither_q_nor_v():
+def given_advantage(monkeypatch, agent, batch, advantage):
+    """The actor loss's advantage Q - V(s) set to a given one: its target members' Q replaced by advantage + V(s)."""
+    v = agent.value(batch["obs"], batch["obs"][:, :0])[0].detach()
+    monkeypatch.setattr(iql, "advantage_target", lambda agent, batch, args: advantage + v)
+
+
+def test_awr_weights_are_clipped_and_the_actor_loss_reaches_neither_q_nor_v(monkeypatch):
     args = small_args()
     agent = iql.make_iql_agent(args, 3, 2, torch.device("cpu"))
     batch = toy_batch()
     advantage = torch.linspace(-1.0, 5.0, 64)  # exp(10 * 5) far above the clip
-    loss, weights, _ = iql.actor_loss(agent, batch, advantage, args)
+    given_advantage(monkeypatch, agent, batch, advantage)
+    loss, weights, _ = iql.actor_loss(agent, batch, args)
     assert float(weights.max()) == 100.0
     assert float(weights.min()) == pytest.approx(np.exp(-10.0))
     loss.backward()
     assert all(p.grad is None for m in (agent.critic, agent.target_critic, agent.value) for p in m.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.actor.parameters())
     # and in a whole update the advantage enters the actor loss detached
+    monkeypatch.undo()
     agent = iql.make_iql_agent(args, 3, 2, torch.device("cpu"))
     losses = iql.update_step(agent, batch, args)
     assert set(losses) >= {"losses/value", "losses/critic_td", "losses/actor"}
@@ -54,7 +62,9 @@ def test_awr_weights_are_clipped_and_the_actor_loss_reaches_neither_q_nor_v():
 
 def test_gaussian_actor_acts_clipped_without_dropout_and_trains_with_it():
     actor = iql.GaussianActor(3, 2, (32, 32), dropout=0.5)
-    assert sum(isinstance(m, torch.nn.Dropout) for m in actor.trunk) == 2
+    # WSRL's MLP: Dense, Dropout, LayerNorm, ReLU
+    assert [type(m).__name__ for m in actor.trunk] == ["Linear", "Dropout", "LayerNorm", "ReLU"] * 2
+    assert all(isinstance(m, iql.Dropout) for m in actor.trunk if type(m).__name__ == "Dropout")
     with torch.no_grad():
         actor.mean.bias.fill_(3.0)  # a mean outside the action box
     obs = torch.randn(8, 3)
@@ -71,8 +81,8 @@ def test_kl_term_enters_the_actor_loss_with_its_weight_and_only_when_asked():
     args = small_args()
     agent = iql.make_iql_agent(args, 3, 2, torch.device("cpu"))
     offline_actor = iql.GaussianActor(3, 2, args.actor_hidden, 0.0).requires_grad_(False)  # a different policy
-    batch, advantage = toy_batch(), torch.zeros(64)
-    awr, _, policy = iql.actor_loss(agent, batch, advantage, args)
+    batch = toy_batch()
+    awr, _, policy = iql.actor_loss(agent, batch, args)
     no_kl = iql.offline_policy_kl(policy, batch["obs"], None)
     kl = iql.offline_policy_kl(policy, batch["obs"], offline_actor)
     assert float(no_kl) == 0.0 and float(kl) > 0.0

@@ -69,10 +69,10 @@ def test_wsrl_online_step_is_four_critic_steps_on_quarters_then_one_actor_step(m
     events, seen = [], []
     real_critic_step, real_soft_update = wsrl.critic_step, wsrl.soft_update
 
-    def critic_step(agent_, minibatch, args_, critic_shift=None):
+    def critic_step(agent_, minibatch, *rest):
         events.append("critic")
         seen.append(minibatch["obs"])
-        return real_critic_step(agent_, minibatch, args_, critic_shift)
+        return real_critic_step(agent_, minibatch, *rest)
 
     def soft_update(agent_, tau):
         events.append("target")
@@ -85,8 +85,11 @@ def test_wsrl_online_step_is_four_critic_steps_on_quarters_then_one_actor_step(m
         real_step = optimizer.step
         monkeypatch.setattr(optimizer, "step", lambda *a, _s=real_step, _n=name, **k: (events.append(_n), _s(*a, **k)))
     batch = toy_batch(batch=16)
-    wsrl.online_update_step(agent, batch, args)
-    assert events == ["critic", "target"] * 4 + ["actor_optimizer", "temperature_optimizer"]
+    wsrl.high_utd_update_step(agent, batch, 0.0, wsrl.online_settings(args))
+    # as WSRL's update_high_utd, whose every update steps every optimizer: the actor's and the temperature's on zero
+    # gradients in the critic steps
+    assert events == ["critic", "actor_optimizer", "temperature_optimizer", "target"] * 4 + [
+        "actor_optimizer", "temperature_optimizer"]
     assert [len(obs) for obs in seen] == [4] * 4
     assert torch.equal(torch.cat(seen), batch["obs"])  # 4 disjoint quarters, in order, covering the batch
 
@@ -121,7 +124,8 @@ def test_porl_keeps_only_the_actor():
     assert same(parameters(fresh.actor), parameters(pretrained.actor))
     assert not same(parameters(fresh.critic), parameters(pretrained.critic))
     assert same(parameters(fresh.critic), parameters(fresh.target_critic))  # its targets start at the new critic
-    assert float(fresh.log_temperature.exp()) == args.init_temperature != float(pretrained.log_temperature.exp())
+    temperature = lambda agent: float(torch.nn.functional.softplus(agent.temperature_param))  # noqa: E731
+    assert temperature(fresh) == pytest.approx(args.init_temperature) and temperature(pretrained) != temperature(fresh)
     assert not fresh.critic_optimizer.state and not fresh.actor_optimizer.state
 
 
@@ -129,9 +133,9 @@ def test_porl_presample_step_trains_the_critic_alone():
     args = dataclasses.replace(porl.preset("pointmaze-umaze"), num_critics=2, critic_hidden=(8,), actor_hidden=(8,))
     agent = porl.make_agent(args, 3, 2, torch.device("cpu"))
     actor, critic = parameters(agent.actor), parameters(agent.critic)
-    temperature = agent.log_temperature.detach().clone()
-    porl.update_step(agent, toy_batch(), 0.0, args, train_actor=False)
-    assert same(parameters(agent.actor), actor) and torch.equal(agent.log_temperature.detach(), temperature)
+    temperature = agent.temperature_param.detach().clone()
+    porl.critic_step(agent, toy_batch(), 0.0, args)  # the pre-sample stage's update
+    assert same(parameters(agent.actor), actor) and torch.equal(agent.temperature_param.detach(), temperature)
     assert not same(parameters(agent.critic), critic)
     porl.update_step(agent, toy_batch(), 0.0, args)
     assert not same(parameters(agent.actor), actor)
@@ -164,4 +168,4 @@ def test_porl_run_keeps_the_pretrained_actor_through_the_presample_stage(pointma
     assert_same_tensors(offline["actor"], final["actor"])
     assert not all(torch.equal(v, final["critic"][k]) for k, v in offline["critic"].items())
     # the pretrained temperature (--keep-temperature), untouched by the pre-sample stage
-    assert torch.equal(final["log_temperature"], offline["log_temperature"])
+    assert torch.equal(final["temperature_param"], offline["temperature_param"])
