@@ -404,7 +404,7 @@ class CriticEnsemble(nn.Module):
             params, head = [[p.detach() for p in group] for group in params], [p.detach() for p in head]
         weights, biases, scales, shifts = params
         x = torch.cat([obs, action], -1)
-        x = x.unsqueeze(0).expand(len(self.weights[0]) if members is None else len(members), *x.shape)  # [M, N, in]
+        x = x.unsqueeze(0).expand(self.num_critics if members is None else len(members), *x.shape)  # [M, N, in]
         for k, (w, b) in enumerate(zip(weights, biases)):
             x = torch.baddbmm(b, x, w)  # [M, N, hidden]
             if k < len(scales):
