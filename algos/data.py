@@ -542,10 +542,12 @@ def _load_minari(task: Task, dataset_id: str) -> OfflineData:
         ds = minari.load_dataset(dataset_id)
     except Exception as e:
         raise DatasetError(f"Minari dataset {dataset_id!r} at {minari_root() / dataset_id} cannot be read: {e}") from e
-    parts = []
+    parts, rows = [], 0
     for ep in ds.iterate_episodes():
         obs = map_observation(task, "minari", ep.observations)  # [T + 1, obs_dim]
         rewards = np.asarray(ep.rewards, dtype=np.float64)
+        refuse_non_finite(f"minari:{dataset_id}", "rewards", rewards, "of the dataset's steps", rows)
+        rows += len(rewards)
         if task.domain == "kitchen":
             raw = rewards
             success = rewards >= 4.0
@@ -585,6 +587,7 @@ def _load_d4rl_hdf5(task: Task, path: str) -> OfflineData:
                                    f"rewards, terminals, timeouts; it has {sorted(f.keys())})")
         obs, actions = f["observations"][:], f["actions"][:]
         rewards = f["rewards"][:].astype(np.float64).reshape(-1)
+        refuse_non_finite(f"hdf5:{path}", "rewards", rewards, "of the file")
         terminals = f["terminals"][:].astype(bool).reshape(-1)
         timeouts = f["timeouts"][:].astype(bool).reshape(-1)
         next_obs = f["next_observations"][:] if "next_observations" in f else None
@@ -705,6 +708,18 @@ def _check_fits(task: Task, data: OfflineData) -> None:
         if arr.ndim != 2 or arr.shape[1] != want:
             raise DatasetError(f"{data.source}: key {key!r} has shape {arr.shape}, but task {task.name!r} "
                                f"({task.env_id}, {data.layout} layout) needs (N, {want})")
+    for key, arr in (("observations", data.observations), ("next_observations", data.next_observations),
+                     ("actions", data.actions)):
+        refuse_non_finite(data.source, key, arr, "of the transitions as loaded")
+
+
+def refuse_non_finite(source: str, key: str, arr: np.ndarray, rows: str, offset: int = 0) -> None:
+    """A NaN or inf in the data would train until the first non-finite loss (and --resume would meet it again):
+    refused, naming the source, the key and the first bad row (offset: the rows of arr's part before it)."""
+    bad = ~np.isfinite(np.asarray(arr, dtype=np.float64).reshape(len(arr), -1)).all(1)
+    if bad.any():
+        raise DatasetError(f"{source}: key {key!r} holds a non-finite value (nan or inf), first at row "
+                           f"{offset + int(np.argmax(bad))} {rows}: fix or drop those transitions")
 
 
 # ---- command line ----

@@ -243,9 +243,12 @@ def refuse(message: str) -> None:
 
 
 def check_domains(args: Args) -> None:
-    """Every numeric flag inside its FLAG_DOMAINS entry (each value of a tuple), or a one-line refusal."""
+    """Every numeric flag inside its FLAG_DOMAINS entry (each value of a tuple, and a tuple not empty: a network of no
+    hidden layer is not one of the thesis's), or a one-line refusal."""
     for name, domain in FLAG_DOMAINS.items():
         value = getattr(args, name)
+        if value == ():
+            refuse(f"--{name.replace('_', '-')}: needs at least one value")
         values = value if isinstance(value, tuple) else () if value is None else (value,)
         test, allowed = DOMAIN_TESTS[domain]
         if not all(test(v) for v in values):
@@ -303,7 +306,13 @@ def torch_device(args: Args) -> torch.device:
     """--device (auto: cuda when there is one), with torch's CPU threads set from --threads."""
     # torch may count more threads than the cores this process can use
     torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
-    return torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
+    except RuntimeError:
+        refuse(f"--device {args.device}: not a torch device (auto, cpu, cuda, cuda:N)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        refuse(f"--device {args.device}: this machine has no CUDA device torch can use; pass --device cpu (or auto)")
+    return device
 
 
 # ---- networks ----

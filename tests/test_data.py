@@ -248,6 +248,20 @@ def test_hdf5_missing_key_and_wrong_shape(tmp_path):
         data.load_dataset("antmaze-large-diverse", str(tmp_path / "junk.hdf5"))
 
 
+@pytest.mark.parametrize("key", ["observations", "actions", "rewards"])
+def test_non_finite_values_are_refused_naming_the_key_and_row(tmp_path, key):
+    path = tmp_path / "nan.hdf5"
+    write_hdf5(path, "antmaze-large-diverse")
+    with h5py.File(path, "r+") as f:
+        column = f[key][...]
+        column[3] = np.inf if key == "rewards" else np.nan
+        f[key][...] = column
+    with pytest.raises(data.DatasetError) as err:
+        data.load_dataset("antmaze-large-diverse", str(path))
+    message = str(err.value)
+    assert str(path) in message and f"key {key!r}" in message and "non-finite" in message and "row 3" in message
+
+
 def test_awac_missing_key(tmp_path):
     path = tmp_path / "x.npy"
     np.save(path, np.array([dict(observations=np.zeros((2, 39)), actions=np.zeros((2, 28)))], dtype=object),

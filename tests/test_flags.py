@@ -76,6 +76,32 @@ def test_flags_that_cannot_go_together_are_refused(algo, overrides, says, tmp_pa
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("algo", ALGO_FILES)
+def test_an_empty_hidden_size_list_is_refused(algo, tmp_path, capsys, no_dataset):
+    module = importlib.import_module(algo)
+    for name in ("critic_hidden", "actor_hidden"):
+        with pytest.raises(SystemExit) as refused:
+            module.main(tiny_args(module, tmp_path, name, **{name: ()}))
+        err = capsys.readouterr().err.strip()
+        assert refused.value.code == 2 and err == f"error: --{name.replace('_', '-')}: needs at least one value", err
+        assert not (tmp_path / name).exists()
+
+
+@pytest.mark.parametrize("algo", ALGO_FILES)
+def test_a_device_that_is_not_there_is_refused_before_the_dataset(algo, tmp_path, capsys, no_dataset):
+    module = importlib.import_module(algo)
+    devices = {"nonsense": "not a torch device"}
+    if not torch.cuda.is_available():
+        devices["cuda"] = "no CUDA device"
+    for device, says in devices.items():
+        with pytest.raises(SystemExit) as refused:
+            extra = {"wsrl": dict(online_batch_size=64), "porl": dict(presample_steps=60)}.get(algo, {})
+            module.main(dataclasses.replace(tiny_args(module, tmp_path, device, **extra), device=device))
+        err = capsys.readouterr().err.strip()
+        assert refused.value.code == 2 and len(err.splitlines()) == 1 and err.startswith(f"error: --device {device}: ")
+        assert says in err and not (tmp_path / device).exists(), err
+
+
 def test_zero_where_it_means_something_is_accepted(tmp_path, no_dataset):
     """--online-steps 0 (offline only), --offline-eval-every 0, --beta0 0, warm-up = online steps: no refusal (the
     run gets as far as the dataset, which this test withholds)."""
