@@ -227,8 +227,6 @@ def load_reference(module, agent, ref: dict[str, np.ndarray]) -> None:
                 else:
                     raise AssertionError(f"WSRL's agent has no {name}")
         agent.target_critic.load_state_dict(agent.critic.state_dict())
-        if module is iql:
-            agent.target_value.load_state_dict(agent.value.state_dict()) if hasattr(agent, "target_value") else None
 
 
 def relative(ours: torch.Tensor, theirs: np.ndarray, transposed: bool) -> float:
