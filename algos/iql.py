@@ -13,17 +13,22 @@ learning rates: no schedule restarts at the online phase.
 from __future__ import annotations
 
 import copy
-import copy
 import csv
 import dataclasses
+import errno
+import fcntl
+import io
 import json
 import math
 import os
+import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal, NoReturn, Optional
 
 # Before torch loads OpenMP: idle OpenMP threads sleep instead of spin-waiting, so that runs side by side
 # do not slow each other down (36x measured on 2 cores; tests/README.md). A value the user set wins.
@@ -55,7 +60,11 @@ class Args:
     run_dir: Optional[str] = None
     """where the run writes its files; default runs/{env}__{algo}__s{seed}__{time}"""
     resume: Optional[str] = None
-    """RUN_DIR of an interrupted run to continue from its last checkpoint (its config.json is used)"""
+    """RUN_DIR of an interrupted run to continue from its last checkpoint, with the settings of its config.json; of
+    the other flags only --online-steps (to lengthen an unfinished run), --device, --threads, --checkpoint-every,
+    --log-every, --track and --wandb-project apply to it, and any other that differs from the run's is refused"""
+    overwrite: bool = False
+    """with --run-dir: replace the files of a run already there (without it, a --run-dir holding files is refused)"""
     load_offline: Optional[str] = None
     """an offline.pt to start from: skips the offline phase"""
     device: str = "auto"
@@ -207,16 +216,21 @@ FLAG_DOMAINS = {  # what each numeric flag accepts (DOMAIN_TESTS); check_flags r
 }
 DOMAIN_TESTS = {  # domain: (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
-    "int >= 0": (lambda v: v >= 0, "a whole number >= 0"), "> 0": (lambda v: v > 0, "a number > 0"),
-    ">= 0": (lambda v: v >= 0, "a number >= 0"), "in [0, 1]": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
+    "> 0": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+    ">= 0": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "in [0, 1]": (lambda v: 0 <= v <= 1, "in [0, 1]"),
     "in (0, 1]": (lambda v: 0 < v <= 1, "in (0, 1]"), "in (0, 1)": (lambda v: 0 < v < 1, "in (0, 1)"),
     "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)"), "finite": (math.isfinite, "a finite number")}
 
 
-def refuse(message: str) -> None:
-    """Bad input: one line on stderr and tyro's exit status 2, before anything is loaded or written."""
+def refuse(message: str) -> NoReturn:
+    """Bad input: one line on stderr and tyro's exit status 2 (every refusal), before anything is loaded or written
+    where it can be known then."""
     print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(2)
+    refusal = SystemExit(message)  # the message for a caller that catches it; the exit status stays 2
+    refusal.code = 2
+    raise refusal
 
 
 def check_domains(args: Args) -> None:
@@ -244,6 +258,15 @@ def check_flags(args: Args) -> None:
                "update would run (updates start once the online buffer holds a batch)")
 
 
+RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every", "log_every", "track", "wandb_project"}
+
+
+def passed_flags(argv: list[str]) -> set[str]:
+    """The Args fields named on the command line (--x-y, --x-y=v, --no-x-y)."""
+    names = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}
+    return {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in names}
+
+
 def resolve_args(argv: list[str] | None = None) -> Args:
     """Parse flags over the preset of --env, so that --help shows the values in force."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -254,26 +277,35 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         elif a.startswith("--env="):
             env = a.split("=", 1)[1]
     if env not in data.TASKS:
-        raise SystemExit(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
+        refuse(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
     args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
     if args.resume:  # an interrupted run continues with the settings it started with
         if not (Path(args.resume) / "config.json").exists():
-            raise SystemExit(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
+            refuse(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
         try:
             config = json.loads((Path(args.resume) / "config.json").read_text())
         except json.JSONDecodeError as e:
-            raise SystemExit(f"--resume {args.resume}: its config.json is not valid JSON ({e})") from None
+            refuse(f"--resume {args.resume}: its config.json is not valid JSON ({e})")
         made_by = config.pop("algo", None)
         if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
-            raise SystemExit(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
-                             f"with python algos/{made_by}.py --resume {args.resume}")
+            refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
+                   f"with python algos/{made_by}.py --resume {args.resume}")
         unknown = sorted(set(config) - {f.name for f in dataclasses.fields(Args)})
         if unknown:
-            raise SystemExit(f"--resume {args.resume}: its config.json has flags this {ALGO}.py does not know "
-                             f"({', '.join(unknown)}): written by another version")
+            refuse(f"--resume {args.resume}: its config.json has flags this {ALGO}.py does not know "
+                   f"({', '.join(unknown)}): written by another version")
         for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
             config[key] = tuple(config[key]) if config[key] is not None else None
-        args = Args(**{**config, "resume": args.resume, "device": args.device, "threads": args.threads})
+        passed = passed_flags(argv)
+        resumed = Args(**{**config, "resume": args.resume, "device": args.device, "threads": args.threads,
+                          **{k: getattr(args, k) for k in RESUME_FLAGS & passed}})
+        changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
+        if changed:
+            refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so "
+                   + ", ".join(f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {getattr(resumed, k)})"
+                               for k in changed)
+                   + " cannot apply; start a new run with a fresh --run-dir (--help: what --resume takes)")
+        args = resumed
     return args
 
 
@@ -698,7 +730,7 @@ def load_offline_data(args: Args) -> data.OfflineData:
     try:
         return data.load_dataset(args.env, args.dataset)
     except data.DatasetError as e:
-        raise SystemExit(f"error: {e}") from None
+        refuse(str(e))
 
 
 def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
@@ -708,7 +740,7 @@ def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | dat
         return (data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(
             args.env, layout, args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads()), **maze))
     except ValueError as e:
-        raise SystemExit(f"error: --maze-start / --maze-goal: {e}") from None
+        refuse(f"--maze-start / --maze-goal: {e}")
 
 
 # ---- checkpoints and logging ----
@@ -716,10 +748,160 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+def no_space(error: BaseException) -> bool:
+    """A full disk (or quota), as the OS says it or as torch's zip writer does ("file write failed")."""
+    return ((isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT))
+            or "No space left" in str(error) or "file write failed" in str(error))
+
+
+def refuse_no_space(path: Path, error: BaseException) -> NoReturn:
+    refuse(f"no space left on the device of {path.parent} (writing {path.name}: {type(error).__name__}); free some, "
+           f"then continue with --resume {path.parent}")
+
+
 def save_atomic(obj: dict, path: Path) -> None:
+    """torch.save to a temporary file renamed over path: a kill leaves the last complete file, a full disk nothing
+    partial (and one line saying so)."""
     tmp = path.with_suffix(".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:
+        tmp.unlink(missing_ok=True)
+        if no_space(e):
+            refuse_no_space(path, e)
+        raise
+
+
+def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fields)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(text.getvalue(), path)
+
+
+def write_text_atomic(text: str, path: Path) -> None:
+    """A small text file (config.json, evals.csv, diagnostics.csv), as save_atomic."""
+    tmp = path.with_suffix(".tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if no_space(e):
+            refuse_no_space(path, e)
+        raise
+
+
+LOCK_FILE = "run.lock"  # flock-ed by the process writing the run directory, for as long as it lives
+RUN_FILES = ("config.json", "evals.csv", "diagnostics.csv", "checkpoint.pt", "offline.pt", "final.pt", "offline_*.pt",
+             "*.tmp", "events.out.tfevents.*", "diagnostics")  # what a run writes (--overwrite removes these)
+HELD_LOCKS: dict[Path, object] = {}  # run directory -> its open lock file, held by this process
+
+
+def check_run_dir(args: Args) -> Path:
+    """The run directory (--resume, --run-dir, or a new one under runs/), checked before anything loads: a place that
+    cannot be written, or a --run-dir that already holds files (another run's, or the user's own), is refused in one
+    line; --resume continues a run there, --overwrite replaces a run's files."""
+    run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}")
+    flag = "--resume" if args.resume else "--run-dir"
+    existing = run_dir
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        refuse(f"{flag} {run_dir}: {existing} is a file, so no folder can be made there; pass another {flag}")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        refuse(f"{flag} {run_dir}: {existing} is not writable by this user; pass a --run-dir that is")
+    if existing == run_dir and not args.resume and not args.overwrite:
+        held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE)
+        if held:
+            refuse(f"--run-dir {run_dir} already holds {', '.join(held[:3])}{' ...' if len(held) > 3 else ''}: "
+                   f"continue that run with --resume {run_dir}, or pass a fresh --run-dir (--overwrite replaces a "
+                   "run's files)")
+    return run_dir
+
+
+def lock_run_dir(run_dir: Path) -> None:
+    """Makes the run directory and holds its lock (fcntl.flock on run.lock) for the rest of this process's life, so
+    that a second process on the same run (the same command twice, a sweep relaunched beside an orphan) is refused."""
+    key = run_dir.resolve()
+    if key in HELD_LOCKS:  # this process's own earlier run there (main called again in one process)
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = open(run_dir / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "?"
+        lock.close()
+        refuse(f"{run_dir} is being written by another process (pid {holder}): wait for it or stop it, then "
+               f"--resume {run_dir}")
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
+    HELD_LOCKS[key] = lock
+
+
+def start_fresh(args: Args, run_dir: Path) -> None:
+    """A new run's directory, under its lock: nothing of another run's there (one started since check_run_dir
+    looked is refused; --overwrite removes a run's files), then its config.json."""
+    held = sorted(p for p in run_dir.iterdir() if p.name != LOCK_FILE)
+    if held and not args.overwrite:
+        refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0].name}); pass a fresh --run-dir")
+    for pattern in RUN_FILES if args.overwrite else ():
+        for path in run_dir.glob(pattern):
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    write_text_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
+
+
+def lengthen(args: Args, run_dir: Path, state: dict) -> None:
+    """--resume with --online-steps: an unfinished run continues to the new length (config.json says so); a finished
+    run, or a length below the step reached, is refused."""
+    config = json.loads((run_dir / "config.json").read_text())
+    if config["online_steps"] == args.online_steps:
+        return
+    if state.get("finished"):
+        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: the run finished at {config['online_steps']} "
+               "(final.pt and its last evaluation are written); start a new run with a fresh --run-dir")
+    reached = state["step"] if state["phase"] != "offline" else 0
+    if args.online_steps < reached:
+        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
+    write_text_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
+    print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
+
+
+class StopSignal:
+    """SIGTERM (Slurm's preemption, scancel) and SIGUSR1 (sbatch --signal=USR1@120, before the time limit) are noted;
+    at the run's next safe point (offline: after the update; online: at the end of the episode, as an environment's
+    state is not saved) it writes checkpoint.pt and exits with status 128 + the signal's number, and --resume
+    continues exactly where it stopped."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self.previous = {}
+        if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
+            for signum in (signal.SIGTERM, signal.SIGUSR1):
+                self.previous[signum] = signal.signal(signum, self.note)
+
+    def note(self, signum: int, frame) -> None:
+        self.received = signum
+
+    def at_safe_point(self, save, run_dir: Path, phase: str, step: int) -> None:
+        if self.received is None:
+            return
+        save("checkpoint.pt")
+        print(f"[{ALGO}] {signal.Signals(self.received).name}: stopped at {phase} step {step} with checkpoint.pt "
+              f"saved; continue with --resume {run_dir}", flush=True)
+        self.close()
+        raise SystemExit(128 + self.received)
+
+    def close(self) -> None:  # the handlers before the run's, back
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)
+        self.previous = {}
 
 
 def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
@@ -739,8 +921,8 @@ def agent_state(agent: Agent) -> dict:
 
 def load_agent_state(agent: Agent, state: dict) -> None:
     if "temperature_param" not in state:
-        raise SystemExit("a checkpoint written before the agent followed WSRL's (a critic head shared by the members, "
-                         "a softplus temperature): start it again with this version")
+        refuse("a checkpoint written before the agent followed WSRL's (a critic head shared by the members, "
+               "a softplus temperature): start it again with this version")
     for k, m in agent.modules().items():
         m.load_state_dict(state[k])
     with torch.no_grad():
@@ -751,14 +933,14 @@ def load_agent_state(agent: Agent, state: dict) -> None:
 def read_checkpoint(path: Path | str, flag: str) -> dict:
     """A checkpoint read to the CPU, or a one-line refusal naming the file that is missing or not a checkpoint."""
     if not Path(path).is_file():
-        raise SystemExit(f"{flag} {path}: no such file")
+        refuse(f"{flag} {path}: no such file")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # torch's own message speaks of zip archives and pickles
-        raise SystemExit(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}): a partial copy, or another "
-                         "kind of file") from None
+        refuse(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}): a partial copy, or another "
+               "kind of file")
     if not isinstance(checkpoint, dict) or "agent" not in checkpoint:
-        raise SystemExit(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
+        refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
     return checkpoint
 
 
@@ -766,14 +948,14 @@ def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
     """An offline.pt of a pretraining this file can start from (starts_from: the algorithm files that wrote it)."""
     checkpoint = read_checkpoint(path, "--load-offline")
     if "architecture" not in checkpoint:
-        raise SystemExit(f"--load-offline {path}: not an offline checkpoint of algos/ (no 'architecture' entry)")
+        refuse(f"--load-offline {path}: not an offline checkpoint of algos/ (no 'architecture' entry)")
     if checkpoint.get("algo") not in starts_from:
         made_by = f"{checkpoint['algo']}.py" if "algo" in checkpoint else "an algos/ file older than the 'algo' entry"
-        raise SystemExit(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining "
-                         f"of {' or '.join(f'{a}.py' for a in starts_from)}: pass an offline.pt of one of them")
+        refuse(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining "
+               f"of {' or '.join(f'{a}.py' for a in starts_from)}: pass an offline.pt of one of them")
     if "temperature_param" not in checkpoint["agent"]:
-        raise SystemExit(f"--load-offline {path}: written before the agent followed the thesis's code (WSRL's critic "
-                         "head shared by the members, softplus temperature, update order): pretrain again with this version")
+        refuse(f"--load-offline {path}: written before the agent followed the thesis's code (WSRL's critic "
+               "head shared by the members, softplus temperature, update order): pretrain again with this version")
     return checkpoint
 
 
@@ -782,9 +964,9 @@ def check_architecture(checkpoint: dict, path: str, expected: dict) -> None:
     saved = checkpoint["architecture"]
     mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items() if saved.get(k) != v]
     if mismatches:
-        raise SystemExit(f"--load-offline {path} does not fit this run:\n  " + "\n  ".join(mismatches)
-                         + "\n(pass the matching --env / --num-critics / --critic-hidden / --actor-hidden / "
-                         "--[no-]critic-layernorm / --[no-]actor-layernorm / --std-parameterization)")
+        refuse(f"--load-offline {path} does not fit this run:\n  " + "\n  ".join(mismatches)
+               + "\n(pass the matching --env / --num-critics / --critic-hidden / --actor-hidden / "
+               "--[no-]critic-layernorm / --[no-]actor-layernorm / --std-parameterization)")
 
 
 class FiniteGuard:
@@ -821,11 +1003,16 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
                      offline_checkpoint: dict | None, expected: dict, device: torch.device) -> dict | None:
     """The run's state at its start: an interrupted run's from its checkpoint.pt (--resume: the agent, the online
     buffer and the random streams), else a fresh one, from the --load-offline agent when there is one. None when
-    the run had finished. The run directory is made only now: a start refused on bad input leaves none behind."""
+    the run had finished. The run directory is made (and locked) only now: a start refused on bad input leaves none
+    behind."""
+    if offline_checkpoint is not None:
+        check_architecture(offline_checkpoint, args.load_offline, expected)
+    lock_run_dir(run_dir)
     state = {"phase": "offline", "step": 0, "episode": 0, "eval_rows": []}
     checkpoint_path = run_dir / "checkpoint.pt"
     if args.resume and checkpoint_path.exists():
         checkpoint = read_checkpoint(checkpoint_path, "--resume")
+        lengthen(args, run_dir, checkpoint["state"])
         load_agent_state(agent, checkpoint["agent"])
         online_buffer.load_state_dict(checkpoint["online_buffer"])
         torch.set_rng_state(checkpoint["torch_rng"])
@@ -835,18 +1022,17 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
         print(f"[{ALGO}] resumed from {checkpoint_path}: {state['phase']} step {state['step']}", flush=True)
     else:
         if args.resume:
+            lengthen(args, run_dir, state)
             print(f"[{ALGO}] {run_dir} holds no checkpoint yet: starting from the beginning", flush=True)
+        else:
+            start_fresh(args, run_dir)
         if offline_checkpoint is not None:
-            check_architecture(offline_checkpoint, args.load_offline, expected)
             load_agent_state(agent, offline_checkpoint["agent"])
             state.update(phase="online")
             print(f"[{ALGO}] loaded offline agent from {args.load_offline}: skipping the offline phase", flush=True)
     if state.get("finished"):
         print(f"[{ALGO}] {run_dir} already finished: nothing to resume", flush=True)
         return None
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not args.resume:
-        (run_dir / "config.json").write_text(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2))
     return state
 
 
@@ -931,10 +1117,8 @@ class CriticDiagnostics:
                                                                  self.batch["actions"], self.fixed_actions)
         values = {k: float(v) for k, v in values.items()}
         self.state["diagnostics_rows"].append({"step": step, **{k.split("/")[1]: v for k, v in values.items()}})
-        with open(self.run_dir / "diagnostics.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, list(self.state["diagnostics_rows"][-1]))
-            writer.writeheader()
-            writer.writerows(self.state["diagnostics_rows"])
+        write_csv(self.run_dir / "diagnostics.csv", list(self.state["diagnostics_rows"][-1]),
+                  self.state["diagnostics_rows"])
         return values
 
     def snapshot(self, agent: Agent, step: int) -> None:
@@ -966,7 +1150,7 @@ class Logger:
             try:
                 import wandb
             except ImportError:
-                raise SystemExit("--track needs Weights & Biases: pip install wandb") from None
+                refuse("--track needs Weights & Biases: pip install wandb")
             self.wandb = wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args),
                                     dir=str(run_dir), resume="allow", id=run_dir.name, sync_tensorboard=True)
         self.writer = SummaryWriter(str(run_dir))
@@ -982,10 +1166,7 @@ class Logger:
         self.update_cost: float | None = None  # seconds per gradient step, measured
 
     def _write_evals(self) -> None:
-        with open(self.evals_path, "w", newline="") as f:
-            writer = csv.DictWriter(f, ["phase", "step", "success_rate", "return", "wall_time"])
-            writer.writeheader()
-            writer.writerows(self.eval_rows)
+        write_csv(self.evals_path, ["phase", "step", "success_rate", "return", "wall_time"], self.eval_rows)
 
     def scalars(self, values: dict, step: int) -> None:
         values = {k: float(v) for k, v in values.items()}
@@ -1035,7 +1216,7 @@ class Logger:
 def main(args: Args) -> Path:
     check_flags(args)  # a bad flag is refused before anything loads
     device = torch_device(args)
-    run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}")
+    run_dir = check_run_dir(args)  # one that cannot be written, or holds another run, is refused now too
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
@@ -1058,6 +1239,7 @@ def main(args: Args) -> Path:
         return run_dir
     logger = Logger(args, run_dir, state["eval_rows"])
     guard = FiniteGuard(run_dir, state["phase"], state["step"])
+    stop = StopSignal()  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
 
     def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
         save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
@@ -1080,6 +1262,7 @@ def main(args: Args) -> Path:
                 save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
             if step % args.checkpoint_every == 0 and step < args.offline_steps:
                 save("checkpoint.pt")
+            stop.at_safe_point(save, run_dir, "offline", step)
         save("offline.pt")
         state.update(phase="online", step=0, episode=0)
         save("checkpoint.pt")
@@ -1137,12 +1320,13 @@ def main(args: Args) -> Path:
             if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
                 state["checkpointed"] = step
                 save("checkpoint.pt")
+            stop.at_safe_point(save, run_dir, "online", step)
             obs = env.reset(seed=episode_seed(args, state["episode"]))
     logger.eval("online", state["step"], *evaluate(agent.actor, eval_env, args.eval_episodes, device))
     save("final.pt")
     state["finished"] = True
     save("checkpoint.pt")
-    for opened in (logger, env, eval_env):
+    for opened in (logger, env, eval_env, stop):
         opened.close()
     return run_dir
 
