@@ -880,20 +880,29 @@ def check_run_dir(args: Args) -> Path:
         refuse(f"{flag} {run_dir}: {existing} is a file, so no folder can be made there; pass another {flag}")
     if not os.access(existing, os.W_OK | os.X_OK):
         refuse(f"{flag} {run_dir}: {existing} is not writable by this user; pass a --run-dir that is")
-    if existing == run_dir and not args.resume and not args.overwrite:
-        held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE)
-        if held:
-            refuse(f"--run-dir {run_dir} already holds {', '.join(held[:3])}{' ...' if len(held) > 3 else ''}: "
-                   f"continue that run with --resume {run_dir}, or pass a fresh --run-dir (--overwrite replaces a "
-                   "run's files)")
+    if existing == run_dir:
+        lock_run_dir(run_dir, hold=False)  # another process writing there is refused now, not after the data load
+    held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if existing == run_dir else []
+    if held and not args.resume and not args.overwrite:
+        if "config.json" in held:
+            refuse(f"--run-dir {run_dir} holds a run already: continue it with --resume {run_dir}, or pass a fresh "
+                   "--run-dir (--overwrite replaces its files)")
+        refuse(f"--run-dir {run_dir} holds files that are not a run's ({', '.join(held[:3])}"
+               f"{' ...' if len(held) > 3 else ''}): pass a fresh --run-dir")
+    if args.resume and "final.pt" in held:
+        saved = json.loads((run_dir / "config.json").read_text()).get("online_steps")
+        if saved != args.online_steps:
+            refuse(f"--resume {run_dir} --online-steps {args.online_steps}: the run finished at {saved} (final.pt and "
+                   "its last evaluation are written); start a longer one with a fresh --run-dir")
     return run_dir
 
 
-def lock_run_dir(run_dir: Path) -> None:
+def lock_run_dir(run_dir: Path, hold: bool = True) -> None:
     """Makes the run directory and holds its lock (fcntl.flock on run.lock) for the rest of this process's life, so
-    that a second process on the same run (the same command twice, a sweep relaunched beside an orphan) is refused."""
+    that a second process on the same run (the same command twice, a sweep relaunched beside an orphan) is refused;
+    hold=False only looks (before anything loads) and lets go."""
     key = run_dir.resolve()
-    if key in HELD_LOCKS:  # this process's own earlier run there (main called again in one process)
+    if key in HELD_LOCKS or not (hold or (run_dir / LOCK_FILE).exists()):  # held here already; nothing to peek at
         return
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = open(run_dir / LOCK_FILE, "a+")
@@ -905,6 +914,9 @@ def lock_run_dir(run_dir: Path) -> None:
         lock.close()
         refuse(f"{run_dir} is being written by another process (pid {holder}): wait for it or stop it, then "
                f"--resume {run_dir}")
+    if not hold:
+        lock.close()
+        return
     lock.seek(0)
     lock.truncate()
     lock.write(f"{os.getpid()}\n")
@@ -925,14 +937,14 @@ def start_fresh(args: Args, run_dir: Path) -> None:
 
 
 def lengthen(args: Args, run_dir: Path, state: dict) -> None:
-    """--resume with --online-steps: an unfinished run continues to the new length (config.json says so); a finished
-    run, or a length below the step reached, is refused."""
+    """--resume with --online-steps: an unfinished run continues to the new length (config.json says so), as if it
+    had started with it; a finished run, or a length below the step reached, is refused."""
     config = json.loads((run_dir / "config.json").read_text())
     if config["online_steps"] == args.online_steps:
         return
-    if state.get("finished"):
-        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: the run finished at {config['online_steps']} "
-               "(final.pt and its last evaluation are written); start a new run with a fresh --run-dir")
+    if state.get("finished"):  # check_run_dir refuses it first, where final.pt is there
+        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: the run finished at {config['online_steps']}; "
+               "start a longer one with a fresh --run-dir")
     reached = state["step"] if state["phase"] != "offline" else 0
     if args.online_steps < reached:
         refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")

@@ -6,7 +6,6 @@ import importlib
 import math
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -47,14 +46,25 @@ def test_every_numeric_flag_is_refused_outside_its_domain(algo, tmp_path, capsys
     for name, domain in module.FLAG_DOMAINS.items():
         value, allowed = bad_value(module, name, domain), module.DOMAIN_TESTS[domain][1]
         args = dataclasses.replace(tiny_args(module, tmp_path, name), **{name: value})
-        start = time.perf_counter()
         with pytest.raises(SystemExit) as refused:
             module.main(args)
         err = capsys.readouterr().err.strip()
         assert refused.value.code == 2, (name, refused.value.code)
         assert len(err.splitlines()) == 1 and err.startswith(f"error: --{name.replace('_', '-')} "), (name, err)
         assert f"must be {allowed}" in err, err
-        assert not (tmp_path / name).exists() and time.perf_counter() - start < 1.0, name
+        assert not (tmp_path / name).exists(), name  # and, by no_dataset, before the dataset loaded
+
+
+@pytest.mark.parametrize("algo", ALGO_FILES)
+def test_an_infinite_rate_or_weight_is_refused(algo, tmp_path, capsys, no_dataset):
+    """inf passes "> 0" and ">= 0" as comparisons; a learning rate or loss weight of inf trains to a non-finite loss."""
+    module = importlib.import_module(algo)
+    for name, domain in module.FLAG_DOMAINS.items():
+        if domain in ("> 0", ">= 0") and "tuple" not in str(numeric_fields(module)[name]):
+            with pytest.raises(SystemExit) as refused:
+                module.main(dataclasses.replace(tiny_args(module, tmp_path, name), **{name: math.inf}))
+            err = capsys.readouterr().err.strip()
+            assert refused.value.code == 2 and err == f"error: --{name.replace('_', '-')} inf: must be a finite number {domain}", err
 
 
 @pytest.mark.parametrize("algo,overrides,says", [

@@ -1,0 +1,176 @@
+"""No run is lost, overwritten or mislabelled: a run directory belongs to one run and one process, SIGTERM / SIGUSR1
+checkpoint and exit, --resume takes only the flags it can honour, a full disk is said in one line."""
+
+import dataclasses
+import errno
+import fcntl
+import importlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import data
+from checkpoint_hash import agent_hash
+from conftest import ROOT, tiny_args
+from test_cql import read_evals
+from test_cql_family import _cli, assert_same_tensors
+
+ALGOS = ROOT / "algos"
+
+
+def run_cli(*argv, env=None):
+    return subprocess.run([sys.executable, *map(str, argv)], env=env, capture_output=True, text=True, timeout=600)
+
+
+def one_line_refusal(done, says):
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and says in lines[0], (done.returncode, done.stderr[-2000:])
+
+
+@pytest.fixture
+def no_dataset(monkeypatch):
+    def load_dataset(*args, **kwargs):
+        raise AssertionError("the dataset was loaded before the refusal")
+
+    monkeypatch.setattr(data, "load_dataset", load_dataset)
+
+
+@pytest.mark.parametrize("algo", ["cql", "sac"])  # sac.py has its own restore_or_start
+def test_a_run_directory_holds_one_run(pointmaze_data, tmp_path, algo, monkeypatch):
+    module = importlib.import_module(algo)
+    run = module.main(tiny_args(module, tmp_path, "run"))
+    first = agent_hash(str(run / "final.pt"))
+    with pytest.raises(SystemExit) as again:  # the same command again, or another seed into the same directory
+        module.main(tiny_args(module, tmp_path, "run", seed=1))
+    assert again.value.code == 2 and "holds a run already: continue it with --resume" in str(again.value)
+    assert agent_hash(str(run / "final.pt")) == first and '"seed": 0' in (run / "config.json").read_text()
+
+    module.main(tiny_args(module, tmp_path, "run", seed=1, overwrite=True))  # on purpose: replaced, not mixed
+    assert '"seed": 1' in (run / "config.json").read_text() and agent_hash(str(run / "final.pt")) != first
+    assert len(list(run.glob("events.out.tfevents.*"))) == 1
+
+    def load_dataset(*args, **kwargs):
+        raise AssertionError("the dataset was loaded before the refusal")
+
+    monkeypatch.setattr(data, "load_dataset", load_dataset)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.json").write_text("the user's own")  # a folder of the user's that happens to hold one
+    (mine / "notes.txt").write_text("the user's own")
+    with pytest.raises(SystemExit) as theirs:
+        module.main(tiny_args(module, tmp_path, "mine"))
+    assert theirs.value.code == 2 and (mine / "config.json").read_text() == "the user's own"
+    (mine / "config.json").unlink()
+    with pytest.raises(SystemExit, match=r"holds files that are not a run's \(notes.txt\)"):
+        module.main(tiny_args(module, tmp_path, "mine"))
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(SystemExit, match="a-file is a file, so no folder can be made there") as in_a_file:
+        module.main(dataclasses.replace(tiny_args(module, tmp_path), run_dir=str(tmp_path / "a-file" / "run")))
+    assert in_a_file.value.code == 2
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only folder")
+def test_a_read_only_folder_is_refused_before_the_data_loads(tmp_path, no_dataset):
+    import cql
+
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o555)
+    with pytest.raises(SystemExit, match="is not writable by this user"):
+        cql.main(dataclasses.replace(tiny_args(cql, tmp_path), run_dir=str(locked / "run")))
+
+
+def test_a_second_process_on_a_run_directory_is_refused(pointmaze_data, tmp_path):
+    """This process ran there and holds the lock, as a live run does: another start or --resume is refused before its
+    dataset loads; once the lock is free, --resume goes on."""
+    import cql
+
+    run = cql.main(tiny_args(cql, tmp_path, "run", online_steps=0))
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "no-datasets")}  # a refusal after the load would say so
+    one_line_refusal(run_cli(ALGOS / "cql.py", "--resume", run), f"is being written by another process (pid {os.getpid()})")
+    one_line_refusal(run_cli(ALGOS / "cql.py", "--run-dir", run, "--overwrite", env=env), "being written by another")
+    lock = cql.HELD_LOCKS.pop(run.resolve())
+    lock.close()  # as when this process ends
+    done = run_cli(ALGOS / "cql.py", "--resume", run)
+    assert done.returncode == 0 and "already finished" in done.stdout, done.stderr[-2000:]
+    with open(run / "run.lock") as held:  # and the lock is free again
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def test_resume_takes_only_the_flags_it_can_honour(pointmaze_data, tmp_path, no_dataset):
+    import cql
+
+    run = tmp_path / "run"
+    run.mkdir()
+    config = {"algo": "cql", **dataclasses.asdict(tiny_args(cql, tmp_path, "run"))}
+    (run / "config.json").write_text(json.dumps(config))
+    argv = ["--resume", str(run)]
+    assert cql.resolve_args([*argv, "--online-steps", "400", "--threads", "1"]).online_steps == 400
+    assert cql.resolve_args([*argv, "--seed", "0", "--env", "pointmaze-umaze"]).seed == 0  # the run's own values
+    for flags, says in [(["--seed", "7"], "--seed 7 (the run's: 0) cannot apply"),
+                        (["--no-critic-layernorm"], "--critic-layernorm False (the run's: True)"),
+                        (["--overwrite"], "--overwrite True (the run's: False)")]:
+        with pytest.raises(SystemExit, match=re.escape(f"continues a run with the settings of its config.json, so {says}")):
+            cql.resolve_args([*argv, *flags])
+    (run / "final.pt").write_text("")
+    with pytest.raises(SystemExit, match="the run finished at 120"):
+        cql.main(cql.resolve_args([*argv, "--online-steps", "400"]))
+
+
+@pytest.mark.parametrize("algo,phase,signum,lengthen", [("cql", "offline", signal.SIGTERM, False),
+                                                        ("anchor", "online", signal.SIGUSR1, True)])
+def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data, tmp_path, algo, phase, signum,
+                                                                  lengthen):
+    """Signalled mid-phase, the run checkpoints at its next safe point and exits 128 + signal; resumed (and, online,
+    lengthened from 500 to 700 steps with --online-steps), it ends with the uninterrupted run's weights, bit for bit."""
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
+    long = ["--offline-steps", "1500"] if phase == "offline" else []
+    full = tmp_path / "full"
+    subprocess.run(_cli(algo, full, *long), env=env, check=True, capture_output=True, timeout=600)
+    stopped = tmp_path / "stopped"
+    proc = subprocess.Popen(_cli(algo, stopped, *long, *(["--online-steps", "500"] if lengthen else [])), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+        if line.startswith(f"[{phase} ") and "/" in line.split("]")[0]:  # a progress line of the phase
+            proc.send_signal(signum)
+            break
+    out = proc.stdout.read()
+    assert proc.wait(timeout=600) == 128 + signum, out[-2000:]
+    assert f"{signum.name}: stopped at {phase} step" in out and f"--resume {stopped}" in out, out[-2000:]
+    state = torch.load(stopped / "checkpoint.pt", weights_only=False)["state"]
+    assert state["phase"] == phase and 0 < state["step"] < (1500 if phase == "offline" else 500), state
+    assert not (stopped / "final.pt").exists()
+    resumed = run_cli(ALGOS / f"{algo}.py", "--resume", stopped, *(["--online-steps", "700"] if lengthen else []),
+                      env=env)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert read_evals(stopped) == read_evals(full)
+    assert_same_tensors(*[torch.load(run / "final.pt", weights_only=False)["agent"] for run in (full, stopped)])
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing_partial(pointmaze_data, tmp_path, monkeypatch, capsys):
+    import cql
+
+    def torch_save_full(obj, path, *args, **kwargs):
+        Path(path).write_bytes(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos 64 vs 0: file write failed")
+
+    monkeypatch.setattr(torch, "save", torch_save_full)
+    with pytest.raises(SystemExit) as full:
+        cql.main(tiny_args(cql, tmp_path, "run"))
+    err = capsys.readouterr().err.strip()
+    assert full.value.code == 2 and len(err.splitlines()) == 1, err
+    assert err.startswith(f"error: no space left on the device of {tmp_path / 'run'} (writing checkpoint.pt"), err
+    assert not list((tmp_path / "run").glob("*.tmp"))
+
+    def write_text_full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", write_text_full)
+    with pytest.raises(SystemExit, match=r"no space left on the device of .*run2 \(writing config.json: OSError\)"):
+        cql.main(tiny_args(cql, tmp_path, "run2"))
