@@ -846,29 +846,44 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
-def no_space(error: BaseException) -> bool:
-    """A full disk (or quota), as the OS says it or as torch's zip writer does ("file write failed")."""
-    return ((isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT))
-            or "No space left" in str(error) or "file write failed" in str(error))
+def write_atomic(content: bytes | str, path: Path) -> None:
+    """Written to a temporary file renamed over path: a kill leaves the last complete file, a full disk nothing
+    partial and one line saying so."""
+    tmp = path.with_suffix(".tmp")
+    try:
+        with open(tmp, "wb" if isinstance(content, bytes) else "w") as f:
+            f.write(content)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        refuse_if_no_space(e, path)
+        raise
 
 
-def refuse_no_space(path: Path, error: BaseException) -> NoReturn:
-    refuse(f"no space left on the device of {path.parent} (writing {path.name}: {type(error).__name__}); free some, "
-           f"then continue with --resume {path.parent}")
+def refuse_if_no_space(error: OSError, path: Path) -> None:
+    """A full disk (or quota) in one line naming the directory; any other error goes on up."""
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        refuse(f"no space left on the device of {path.parent} (writing {path.name}); free some, then continue "
+               f"with --resume {path.parent}")
+
+
+def check_free_space(run_dir: Path) -> None:
+    """Before a disk fills mid-write (TensorBoard's writer thread would fail with tracebacks): at least twice the
+    run's checkpoint.pt, and 16 MiB, free."""
+    checkpoint = run_dir / "checkpoint.pt"
+    needed = 2 * (checkpoint.stat().st_size if checkpoint.exists() else 0) + 16 * 2**20
+    free = shutil.disk_usage(run_dir).free
+    if free < needed:
+        refuse(f"only {free / 2**20:.1f} MiB left on the device of {run_dir} (this run needs {needed / 2**20:.0f} MiB "
+               f"to checkpoint safely); free some, then continue with --resume {run_dir}")
 
 
 def save_atomic(obj: dict, path: Path) -> None:
-    """torch.save to a temporary file renamed over path: a kill leaves the last complete file, a full disk nothing
-    partial (and one line saying so)."""
-    tmp = path.with_suffix(".tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except (OSError, RuntimeError) as e:
-        tmp.unlink(missing_ok=True)
-        if no_space(e):
-            refuse_no_space(path, e)
-        raise
+    """torch.save through memory, so that a full disk is the OS's own error (torch's zip writer reports it as an
+    offset mismatch), then write_atomic."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomic(buffer.getvalue(), path)
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
@@ -876,20 +891,7 @@ def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
     writer = csv.DictWriter(text, fields)
     writer.writeheader()
     writer.writerows(rows)
-    write_text_atomic(text.getvalue(), path)
-
-
-def write_text_atomic(text: str, path: Path) -> None:
-    """A small text file (config.json, evals.csv, diagnostics.csv), as save_atomic."""
-    tmp = path.with_suffix(".tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        if no_space(e):
-            refuse_no_space(path, e)
-        raise
+    write_atomic(text.getvalue(), path)
 
 
 LOCK_FILE = "run.lock"  # flock-ed by the process writing the run directory, for as long as it lives
@@ -964,7 +966,7 @@ def start_fresh(args: Args, run_dir: Path) -> None:
     for pattern in RUN_FILES if args.overwrite else ():
         for path in run_dir.glob(pattern):
             shutil.rmtree(path) if path.is_dir() else path.unlink()
-    write_text_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
+    write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
 
 
 def lengthen(args: Args, run_dir: Path, state: dict) -> None:
@@ -979,7 +981,7 @@ def lengthen(args: Args, run_dir: Path, state: dict) -> None:
     reached = state["step"] if state["phase"] != "offline" else 0
     if args.online_steps < reached:
         refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
-    write_text_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
+    write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
     print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
 
 
@@ -1276,6 +1278,8 @@ class Logger:
                 refuse("--track needs Weights & Biases: pip install wandb")
             self.wandb = wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args),
                                     dir=str(run_dir), resume="allow", id=run_dir.name, sync_tensorboard=True)
+        self.run_dir = run_dir
+        check_free_space(run_dir)
         self.writer = SummaryWriter(str(run_dir))
         if not args.resume:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
@@ -1310,6 +1314,7 @@ class Logger:
         """updates / env_steps: counts since the last line; updates_left: gradient steps still to run. Returns the ETA
         (s; None until an update is timed): env steps left x their measured cost + updates_left x theirs, each cost
         from an interval of that kind alone (warm-up: env steps; offline: updates) or net of the other."""
+        check_free_space(self.run_dir)
         now = time.time()
         elapsed = max(now - self.clock, 1e-9)
         self.clock = now

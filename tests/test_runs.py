@@ -154,23 +154,50 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
 
 
 def test_a_full_disk_is_one_line_and_leaves_nothing_partial(pointmaze_data, tmp_path, monkeypatch, capsys):
+    """Every file a run writes goes through a temporary file; here each such write stops half-way with ENOSPC, as on
+    a disk that fills."""
     import cql
 
-    def torch_save_full(obj, path, *args, **kwargs):
-        Path(path).write_bytes(b"partial")
-        raise RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos 64 vs 0: file write failed")
+    real_open = open
 
-    monkeypatch.setattr(torch, "save", torch_save_full)
+    class FillsUp:
+        def __init__(self, path, mode):
+            self.file = real_open(path, mode)
+
+        def write(self, content):
+            self.file.write(content[: len(content) // 2])
+            self.file.flush()
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.file.close()
+
+    def open_on_full_disk(path, mode="r", *args, **kwargs):
+        return FillsUp(path, mode) if str(path).endswith(".tmp") else real_open(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(cql, "open", open_on_full_disk, raising=False)
     with pytest.raises(SystemExit) as full:
         cql.main(tiny_args(cql, tmp_path, "run"))
     err = capsys.readouterr().err.strip()
     assert full.value.code == 2 and len(err.splitlines()) == 1, err
-    assert err.startswith(f"error: no space left on the device of {tmp_path / 'run'} (writing checkpoint.pt"), err
+    assert err == (f"error: no space left on the device of {tmp_path / 'run'} (writing config.json); free some, then "
+                   f"continue with --resume {tmp_path / 'run'}"), err
     assert not list((tmp_path / "run").glob("*.tmp"))
 
-    def write_text_full(self, *args, **kwargs):
-        raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(Path, "write_text", write_text_full)
-    with pytest.raises(SystemExit, match=r"no space left on the device of .*run2 \(writing config.json: OSError\)"):
-        cql.main(tiny_args(cql, tmp_path, "run2"))
+def test_a_nearly_full_disk_stops_the_run_before_a_write_fails(pointmaze_data, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import cql
+
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage._replace(free=10 * 2**20))
+    with pytest.raises(SystemExit) as full:
+        cql.main(tiny_args(cql, tmp_path, "run"))
+    err = capsys.readouterr().err.strip()
+    assert full.value.code == 2 and len(err.splitlines()) == 1, err
+    assert err.startswith(f"error: only 10.0 MiB left on the device of {tmp_path / 'run'} (this run needs 16 MiB"), err
+    assert not list((tmp_path / "run").glob("events.out.tfevents.*"))
