@@ -586,6 +586,8 @@ def _load_d4rl_hdf5(task: Task, path: str) -> OfflineData:
                 raise DatasetError(f"{path}: missing key {key!r} (a D4RL-format file needs observations, actions, "
                                    f"rewards, terminals, timeouts; it has {sorted(f.keys())})")
         obs, actions = f["observations"][:], f["actions"][:]
+        if len(obs) == 0:
+            raise DatasetError(f"{path}: 'observations' has no rows: the file holds no transitions")
         rewards = f["rewards"][:].astype(np.float64).reshape(-1)
         refuse_non_finite(f"hdf5:{path}", "rewards", rewards, "of the file")
         terminals = f["terminals"][:].astype(bool).reshape(-1)
@@ -635,7 +637,14 @@ def _load_awac(task: Task, paths: list[str]) -> OfflineData:
             trajectories = np.load(path, allow_pickle=True)
         except Exception as e:
             raise DatasetError(f"{path!r} is not a readable AWAC .npy file (a pickled list of trajectory dicts): {e}") from e
+        if not (isinstance(trajectories, np.ndarray) and trajectories.ndim == 1 and len(trajectories)):
+            held = f"a {trajectories.shape} array" if isinstance(trajectories, np.ndarray) else type(trajectories).__name__
+            if isinstance(trajectories, np.ndarray) and trajectories.ndim == 0:
+                held = f"one {type(trajectories.item()).__name__}"
+            raise DatasetError(f"{path}: holds {held}, not a non-empty list of trajectory dicts (AWAC's format)")
         for k, traj in enumerate(trajectories):
+            if not isinstance(traj, dict):
+                raise DatasetError(f"{path}: trajectory {k} is a {type(traj).__name__}, not a dict (AWAC's format)")
             for key in ("observations", "next_observations", "actions", "rewards"):
                 if key not in traj:
                     raise DatasetError(f"{path}: trajectory {k} is missing key {key!r}")

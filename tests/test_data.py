@@ -262,6 +262,27 @@ def test_non_finite_values_are_refused_naming_the_key_and_row(tmp_path, key):
     assert str(path) in message and f"key {key!r}" in message and "non-finite" in message and "row 3" in message
 
 
+def test_an_empty_hdf5_and_an_npy_of_the_wrong_kind_are_refused(tmp_path):
+    path = tmp_path / "empty.hdf5"
+    write_hdf5(path, "antmaze-large-diverse")
+    with h5py.File(path, "r+") as f:
+        for key in list(f.keys()):
+            if isinstance(f[key], h5py.Dataset):
+                shape = f[key].shape
+                del f[key]
+                f.create_dataset(key, shape=(0, *shape[1:]))
+    with pytest.raises(data.DatasetError, match="'observations' has no rows: the file holds no transitions"):
+        data.load_dataset("antmaze-large-diverse", str(path))
+    for name, content, says in [("dict", dict(observations=np.zeros((2, 39))), "holds one dict, not a non-empty list"),
+                                ("empty", [], r"holds a \(0,\) array"),
+                                ("arrays", [np.zeros(3)], "trajectory 0 is a ndarray, not a dict")]:
+        npy = tmp_path / f"{name}.npy"
+        np.save(npy, np.array(content, dtype=object) if name != "arrays" else np.array(content + [None], dtype=object)[:1],
+                allow_pickle=True)
+        with pytest.raises(data.DatasetError, match=says):
+            data.load_dataset("door-binary", str(npy))
+
+
 def test_awac_missing_key(tmp_path):
     path = tmp_path / "x.npy"
     np.save(path, np.array([dict(observations=np.zeros((2, 39)), actions=np.zeros((2, 28)))], dtype=object),
