@@ -27,7 +27,12 @@ Flags are written as in the command line without the dashes: `critic-hidden = [1
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import functools
 import hashlib
+import importlib
+import io
 import json
 import os
 import shlex
@@ -115,6 +120,19 @@ class Job:
     def started(self) -> bool:
         return (self.run_dir / "config.json").exists()
 
+    @property
+    def writer(self) -> Optional[str]:
+        """The pid holding the run directory's lock (a run still writing there, e.g. an orphan of a killed sweep)."""
+        lock = self.run_dir / "run.lock"
+        if not lock.exists():
+            return None
+        with open(lock) as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return f.read().strip() or "?"
+        return None
+
     def argv(self, python: str, threads: int) -> list[str]:
         script = str(ALGOS_DIR / f"{self.algo}.py")
         if self.started:  # an interrupted run continues with the settings it started with
@@ -152,7 +170,24 @@ def algo_fields(algo: str) -> set[str]:
     return {n.target.id.replace("_", "-") for n in args.body if isinstance(n, ast.AnnAssign)}
 
 
-def check_flags(algo: str, flags: list[str], where: str) -> None:
+@functools.lru_cache(maxsize=None)
+def _checked(algo: str, flags: tuple[str, ...], task: str) -> Optional[str]:
+    """What algos/{algo}.py says of these flags (None: it takes them); the same flags recur across seeds."""
+    module = importlib.import_module(algo)
+    said = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(said):
+            module.check_flags(module.resolve_args(["--env", task, *flags]))
+    except SystemExit:
+        lines = [line.strip(" │╭╰─") for line in said.getvalue().splitlines()]
+        reason = next((line for line in lines if line.startswith("error:")), None) or " ".join(l for l in lines if l)
+        return reason.removeprefix("error: ")
+    return None
+
+
+def check_flags(algo: str, flags: list[str], where: str, task: str) -> None:
+    """Every flag one of the file's, and every value one it accepts: parsed and checked by the file's own
+    resolve_args and check_flags, so that --dry-run refuses what the run would refuse."""
     known = algo_fields(algo)
     for f in flags:
         if f.startswith("--"):
@@ -160,6 +195,9 @@ def check_flags(algo: str, flags: list[str], where: str) -> None:
             if name not in known and not (name.startswith("no-") and name[3:] in known):
                 raise GridError(f"{where}: --{name} is not a flag of algos/{algo}.py "
                                 f"(`python algos/{algo}.py --help` lists them)")
+    reason = _checked(algo, tuple(flags), task)
+    if reason:
+        raise GridError(f"{where}: algos/{algo}.py refuses these flags: {reason}")
 
 
 def short_hash(parts: list[str]) -> str:
@@ -182,6 +220,8 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
     for key in ("tasks", "seeds", "algos"):
         if not isinstance(grid.get(key), list) or not grid[key]:
             raise GridError(f"grid {path}: `{key}` must be a non-empty list")
+    if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in grid["seeds"]):
+        raise GridError(f"grid {path}: `seeds` must be whole numbers >= 0, not {grid['seeds']}")
     for task in grid["tasks"]:
         if task not in data.TASKS:
             raise GridError(f"grid {path}: unknown task {task!r}; valid tasks: {', '.join(data.TASKS)}")
@@ -196,6 +236,9 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
     def own(algo: str) -> tuple[list[str], dict]:
         table = dict(grid.get("algo", {}).get(algo, {}))
         variants = table.pop("variants", {"default": {}})
+        if not isinstance(variants, dict) or not variants:
+            raise GridError(f"grid {path}: [algo.{algo}.variants] holds no variant, so {algo} would not run; remove it "
+                            f"(one run called \"default\") or add [algo.{algo}.variants.NAME] tables")
         return as_flags(table, f"{path} [algo.{algo}]"), variants
 
     jobs, offline_jobs = [], {}
@@ -205,7 +248,7 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
                 pre = PRETRAINED_BY[algo]
                 if pre and (pre, task, seed) not in offline_jobs:
                     flags = common + own(pre)[0] + offline_flags + ["--online-steps", "0"]
-                    check_flags(pre, flags, f"{path}: the offline job of {pre}")
+                    check_flags(pre, flags, f"{path}: the offline job of {pre}", task)
                     run_dir = root_dir / task / f"offline-{pre}-{short_hash([pre, *flags])}" / f"s{seed}"
                     offline_jobs[(pre, task, seed)] = Job("offline", pre, "offline", task, seed, flags, run_dir)
     for task in grid["tasks"]:
@@ -215,7 +258,7 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
                 after = offline_jobs.get((PRETRAINED_BY[algo], task, seed))
                 for variant, extra in variants.items():
                     run_flags = common + online_flags + flags + as_flags(extra, f"{path} [algo.{algo}.variants.{variant}]")
-                    check_flags(algo, run_flags, f"{path}: {algo}/{variant}")
+                    check_flags(algo, run_flags, f"{path}: {algo}/{variant}", task)
                     key = [algo, variant, *run_flags, str(after.run_dir.parent.name if after else "")]
                     run_dir = root_dir / task / f"{algo}-{variant}-{short_hash(key)}" / f"s{seed}"
                     jobs.append(Job("online", algo, variant, task, seed, run_flags, run_dir, after=after))
@@ -239,8 +282,9 @@ class RunJob(Checkpointable):
     """What a submitit job executes: the algorithm file in a subprocess, its output appended to RUN_DIR.log.
     Requeued after a timeout or preemption, it is called again and then resumes from the run's checkpoint."""
 
-    def __init__(self, job: Job, python: str, threads: int):
+    def __init__(self, job: Job, python: str, threads: int, sweep_pid: Optional[int] = None):
         self.job, self.python, self.threads = job, python, threads
+        self.sweep_pid = sweep_pid  # local: the sweep's pid; its run is stopped when the sweep is gone (even kill -9)
 
     def __call__(self) -> str:
         argv = self.job.argv(self.python, self.threads)
@@ -251,19 +295,58 @@ class RunJob(Checkpointable):
         with open(log, "a") as f:
             f.write(f"$ {shlex.join(argv)}\n")
             f.flush()
-            process = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+            process = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=REPO,
+                                       preexec_fn=_stop_with_parent)
             pid_file.write_text(str(process.pid))
             try:
-                rc = process.wait()
+                rc = self.wait(process)
             finally:
                 pid_file.unlink(missing_ok=True)
         if rc != 0:
             raise RuntimeError(f"{self.job.name} exited with status {rc}; its output: {log}")
         return str(self.job.run_dir)
 
+    def wait(self, process: subprocess.Popen) -> int:
+        """The run's exit status; a run whose local sweep has gone is sent SIGTERM (it checkpoints and exits)."""
+        while True:
+            try:
+                return process.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                if self.sweep_pid is not None and not _alive(self.sweep_pid):
+                    process.terminate()
+                    return process.wait()
+
+
+def _alive(pid: int) -> bool:
+    """A process that exists and is not a zombie (a killed sweep whose shell has not reaped it yet)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().rsplit(")", 1)[-1].split()[0] == "Z")
+
+
+def _stop_with_parent() -> None:
+    """In the run's process before it starts (Linux): SIGTERM when the process that started it dies."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _log_tail(job: Job, lines: int = 8) -> str:
+    """The last lines of the run's own log, where its error is (submitit's log holds only the exit status)."""
+    log = job.run_dir.parent / f"{job.run_dir.name}.log"
+    tail = log.read_text(errors="replace").rstrip().splitlines()[-lines:] if log.exists() else ["(no log written)"]
+    return "\n".join(f"    | {line}" for line in tail)
+
 
 def describe(job: Job, python: str, threads: int) -> str:
-    state = "done (skipped)" if job.finished else "interrupted: resumes" if job.started else "new"
+    state = ("done (skipped)" if job.finished else f"still being written by process {job.writer}: skipped"
+             if job.writer else "interrupted: resumes" if job.started else "new")
     wait = f", after [{job.after.index}]" if job.after and not job.after.finished else ""
     return f"[{job.index}] {job.name}: {state}{wait}\n    {shlex.join(job.argv(python, threads))}"
 
@@ -302,14 +385,20 @@ def run_local(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
                 except Exception as e:  # noqa: BLE001 (the job's own error, reported and the sweep goes on)
                     failed.append(job)
                     print(f"[sweep] FAILED {job.name}: {str(e).strip().splitlines()[-1]}", flush=True)
+                    print(_log_tail(job), flush=True)
             for job in list(todo):
                 if job.after in failed:
                     todo.remove(job)
                     failed.append(job)
                     print(f"[sweep] skipping {job.name}: its offline job failed", flush=True)
+                elif job.writer and len(running) < a.max_parallel:
+                    todo.remove(job)
+                    failed.append(job)
+                    print(f"[sweep] skipping {job.name}: process {job.writer} is still writing {job.run_dir} (a run "
+                          "of a sweep that was killed?); stop it, then launch again", flush=True)
                 elif len(running) < a.max_parallel and (job.after is None or job.after.finished):
                     todo.remove(job)
-                    running[job] = executor.submit(RunJob(job, a.python, threads))
+                    running[job] = executor.submit(RunJob(job, a.python, threads, os.getpid()))
                     print(f"[sweep {time.time() - start:7.0f}s] started {job.name} ({total - len(todo)}/{total}) "
                           f"-> {job.run_dir}", flush=True)
             if todo or running:

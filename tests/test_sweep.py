@@ -202,3 +202,68 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     assert out.returncode == 0, out.stdout + out.stderr
     log = (run_dir.parent / f"{run_dir.name}.log").read_text()
     assert f"--resume {run_dir}" in log and "resumed from" in log and (run_dir / "final.pt").exists()
+
+
+@pytest.mark.parametrize("edit,message", [
+    (("seeds = [0]", 'seeds = ["zero"]'), "`seeds` must be whole numbers >= 0"),
+    (("[algo.sac]", "[algo.anchor.variants]\n[algo.sac]"), "[algo.anchor.variants] holds no variant, so anchor would not run"),
+    (("[algo.anchor]\n", "[algo.anchor]\nactor-lr = 0\n"), "anchor/default: algos/anchor.py refuses these flags: --actor-lr 0.0: must be a finite number > 0"),
+    (("[algo.anchor]\n", "[algo.anchor.variants.big]\nt-kl = -5\n[algo.anchor]\n"), "anchor/big: algos/anchor.py refuses these flags: --t-kl -5: must be"),
+    (("warmup-steps = 40\n[algo.anchor]", "warmup-steps = 400\n[algo.anchor]"), "--warmup-steps 400 exceeds --online-steps 120"),
+])
+def test_dry_run_refuses_what_the_run_would_refuse(tmp_path, edit, message):
+    grid = write_grid(tmp_path)
+    grid.write_text(grid.read_text().replace(*edit, 1))
+    out = launch(grid, "--dry-run")
+    assert out.returncode == 1 and message in out.stderr and not (tmp_path / "runs").exists(), out.stderr
+
+
+def test_a_failed_run_shows_its_own_error_and_a_locked_run_is_not_resumed(pointmaze_data, tmp_path):
+    import fcntl
+
+    grid = write_grid(tmp_path, algos=("sac",))
+    grid.write_text(grid.read_text().replace("[algo.sac]\n", f"[algo.sac]\nmaze-goal = [0, 0]\n"))
+    out = launch(grid, timeout=300)
+    assert out.returncode == 1 and "FAILED sac/default" in out.stdout, out.stdout
+    assert "| error: --maze-start / --maze-goal: cell (0, 0) is a wall" in out.stdout, out.stdout
+
+    grid = write_grid(tmp_path / "locked", algos=("sac",))
+    run_dir = sweep.load_grid(grid)[0].run_dir
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text("{}")  # a started run ...
+    with open(run_dir / "run.lock", "w") as lock:  # ... that another process still writes (this test holds its lock)
+        lock.write("12345\n")
+        lock.flush()
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        assert "still being written by process 12345: skipped" in launch(grid, "--dry-run").stdout
+        out = launch(grid, timeout=120)
+    assert out.returncode == 1 and f"process 12345 is still writing {run_dir}" in out.stdout, out.stdout
+    assert (run_dir / "config.json").read_text() == "{}" and not (run_dir.parent / f"{run_dir.name}.log").exists()
+
+
+def test_a_sweep_killed_with_sigkill_leaves_no_run_behind(pointmaze_data, tmp_path):
+    """kill -9 of the sweep: its run notices, checkpoints at its next safe point and exits; the relaunch resumes it."""
+    grid = write_grid(tmp_path, algos=("sac",), online_steps=6000, checkpoint_every=100)
+    run_dir = sweep.load_grid(grid)[0].run_dir
+    proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    pid_file = run_dir.parent / f"{run_dir.name}.pid"
+    deadline = time.time() + 120
+    while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    run_pid = int(pid_file.read_text())
+    proc.kill()
+    proc.wait()
+    for _ in range(600):
+        try:
+            os.kill(run_pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("the run outlived its killed sweep")
+    log = (run_dir.parent / f"{run_dir.name}.log").read_text()
+    assert "SIGTERM: stopped at online step" in log and not (run_dir / "final.pt").exists(), log[-2000:]
+    out = launch(grid, timeout=300)
+    assert out.returncode == 0 and (run_dir / "final.pt").exists(), out.stdout
