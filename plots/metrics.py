@@ -94,8 +94,12 @@ def read_run(run_dir: Path) -> Run:
         raise RunError(f"config.json is not valid JSON ({e})") from None
     if not (run_dir / "evals.csv").is_file():
         raise RunError("no evals.csv (the run stopped before its first evaluation)")
-    with open(run_dir / "evals.csv") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with open(run_dir / "evals.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise RunError(f"evals.csv is not a CSV file ({type(e).__name__}); expected columns "
+                       "phase,step,success_rate,return,wall_time") from None
     try:
         online = [(int(r["step"]), float(r["success_rate"]), float(r["wall_time"])) for r in rows if r["phase"] == "online"]
         offline = [(int(r["step"]), float(r["success_rate"])) for r in rows if r["phase"] == "offline"]

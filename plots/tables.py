@@ -12,7 +12,9 @@ Cells are mean ± standard error over seeds, the best of a row in bold (highest 
 or hours; ties all bold). Runs whose settings differ (other than seed and paths) are separate columns
 named by the differing settings. A cell over fewer seeds than the row's most is marked (n=k); a column
 with unfinished runs is marked † and the runs are listed under the table. With several tasks the last
-rows aggregate over them: mean and IQM with stratified-bootstrap 95 % intervals (rliable's estimators).
+rows aggregate over them: mean and IQM with stratified-bootstrap 95 % intervals (rliable's estimators), over
+only the tasks every column has (marked ‡ when that leaves some out). Two directories with the same settings
+and seed are refused (a cell would count one run twice).
 The CSV holds every cell with its bootstrap interval (the aggregate rows also for one task). With a
 --reference column (default: the column named "anchor", if there is one), a last table gives the probability
 that it improves on each other column (rliable's, with a 95 % bootstrap interval) in success at the end of
@@ -60,12 +62,19 @@ def windows_note(runs: list[metrics.Run], windows: str) -> str:
 
 def build(runs: list[metrics.Run], windows: str = "scaled") -> dict:
     """Every cell: (table key, task, column) -> seed summary; plus the columns, tasks and unfinished runs."""
+    runs = list({r.dir.resolve(): r for r in runs}.values())  # a directory named twice (overlapping globs) once
     labels = metrics.label_runs(runs)
     columns = sorted(set(labels.values()))
     tasks = sorted({r.task for r in runs})
     values = defaultdict(list)  # (metric, task, column) -> per-seed values
     seeds = defaultdict(set)
     unfinished = defaultdict(list)
+    first = {}  # (task, column, seed) -> the run directory that has it
+    for r in runs:
+        twin = first.setdefault((r.task, labels[r.dir], r.config["seed"]), r.dir)
+        if twin != r.dir:
+            raise SystemExit(f"{twin} and {r.dir}: the same settings and seed ({r.task}, {labels[r.dir]}, seed "
+                             f"{r.config['seed']}), so a cell would count one run twice; pass one of them")
     for r in runs:
         m = metrics.run_metrics(r, windows)
         col = labels[r.dir]
@@ -76,9 +85,11 @@ def build(runs: list[metrics.Run], windows: str = "scaled") -> dict:
             values[(k, r.task, col)].append(m[k])
     cells = {(key, task, col): metrics.seed_summary(values[(metric, task, col)])
              for key, metric, _, _ in tables_for(windows) for task in tasks for col in columns if seeds[(task, col)]}
-    aggregates = {(key, col): metrics.aggregate({t: values[(metric, t, col)] for t in tasks})
+    # across tasks only over the tasks every column has: columns over other task sets are not comparable
+    common = [t for t in tasks if all(seeds[(t, col)] for col in columns)]
+    aggregates = {(key, col): metrics.aggregate({t: values[(metric, t, col)] for t in common})
                   for key, metric, _, _ in tables_for(windows) for col in columns}
-    return {"cells": cells, "aggregates": aggregates, "columns": columns, "tasks": tasks,
+    return {"cells": cells, "aggregates": aggregates, "columns": columns, "tasks": tasks, "common_tasks": common,
             "unfinished": unfinished, "tables": tables_for(windows), "note": windows_note(runs, windows),
             "values": values}
 
@@ -123,6 +134,12 @@ def best_columns(table: dict, key: str, task: str, lower: bool) -> set[str]:
     return {c for c, v in means.items() if v == target}
 
 
+def aggregate_label(table: dict) -> str:
+    if table["common_tasks"] == table["tasks"]:
+        return "all tasks"
+    return f"the {len(table['common_tasks'])} of {len(table['tasks'])} tasks every column has ‡"
+
+
 def markdown(table: dict) -> str:
     cols, out = table["columns"], [table["note"], ""]
     header = "| task | " + " | ".join(c + (" †" if table["unfinished"].get(c) else "") for c in cols) + " |"
@@ -147,8 +164,12 @@ def markdown(table: dict) -> str:
                 a = table["aggregates"][(key, c)]
                 row.append("–" if math.isnan(a[point]) else
                            f"{a[point]:.2f} [{a[interval][0]:.2f}, {a[interval][1]:.2f}]")
-            out.append(f"| all tasks: {name} [95% CI] | " + " | ".join(row) + " |")
+            out.append(f"| {aggregate_label(table)}: {name} [95% CI] | " + " | ".join(row) + " |")
         out.append("")
+        if len(table["tasks"]) > 1 and table["common_tasks"] != table["tasks"]:
+            left_out = sorted(set(table["tasks"]) - set(table["common_tasks"]))
+            out += [f"‡ aggregates over the tasks every column has ({', '.join(table['common_tasks']) or 'none'}); "
+                    f"left out: {', '.join(left_out)}", ""]
     if table.get("reference"):
         out += improvement(table, table["reference"])
     for c, runs in sorted(table["unfinished"].items()):
@@ -166,7 +187,8 @@ def write_csv(table: dict, path: Path) -> None:
                         len(table["unfinished"].get(col, []))])
         for (key, col), a in table["aggregates"].items():
             for name, point, interval in (("mean", "mean", "mean_ci"), ("IQM", "iqm", "iqm_ci")):
-                w.writerow([key, f"all tasks ({name})", col, "", r(a[point]), "", *map(r, a[interval]), ""])
+                label = aggregate_label(table).rstrip(" ‡")
+                w.writerow([key, f"{label} ({name})", col, "", r(a[point]), "", *map(r, a[interval]), ""])
 
 
 def main(argv: list[str] | None = None) -> str:

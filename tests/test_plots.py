@@ -71,18 +71,21 @@ def test_the_thesis_absolute_windows_on_a_100k_run(tmp_path):
 
 @pytest.mark.parametrize("case,expected", [("missing", "not a directory"), ("no-config", "no config.json"),
                                            ("bad-json", "not valid JSON"), ("no-evals", "no evals.csv"),
-                                           ("bad-evals", "malformed"), ("offline-only", "offline-only")])
+                                           ("bad-evals", "malformed"), ("offline-only", "offline-only"),
+                                           ("binary-evals", "evals.csv is not a CSV file")])
 def test_a_directory_without_numbers_says_why(tmp_path, case, expected):
     d = tmp_path / case
     if case != "missing":
         d.mkdir()
     if case in ("bad-json",):
         (d / "config.json").write_text("{")
-    if case in ("no-evals", "bad-evals", "offline-only"):
+    if case in ("no-evals", "bad-evals", "offline-only", "binary-evals"):
         (d / "config.json").write_text(json.dumps({"algo": "cql", "env": "pen-binary",
                                                    "online_steps": 0 if case == "offline-only" else 800}))
     if case == "bad-evals":
         (d / "evals.csv").write_text("phase,step\nonline,zero\n")
+    if case == "binary-evals":
+        (d / "evals.csv").write_bytes(bytes(range(256)) * 4)
     if case == "offline-only":
         (d / "evals.csv").write_text("phase,step,success_rate,return,wall_time\nonline,0,0.5,0,0\n")
     with pytest.raises(metrics.RunError, match=expected):
@@ -118,6 +121,26 @@ def comparison(tmp_path):
         runs.append(write_run(tmp_path / task / "cql-newer", "cql", task, 3, critic_lr=lr, newer_flag=True,
                               success=[0.8, 0.6, 0.6, 0.6, 0.7, 0.7, 0.7, 0.7, 0.8]))  # a flag the others predate
     return runs
+
+
+def test_tables_refuse_one_run_counted_twice_and_aggregate_over_the_tasks_every_column_has(tmp_path):
+    runs = comparison(tmp_path)
+    copy = write_run(tmp_path / "copy-of-cql0", "cql", "pen-binary", 0, critic_lr=3e-4)  # same settings, same seed
+    with pytest.raises(SystemExit, match="the same settings and seed .*a cell would count one run twice"):
+        tables.main([str(r) for r in runs + [copy]])
+    full = tables.build([metrics.read_run(r) for r in runs + [runs[0]]])  # a directory named twice counts once
+    assert full["cells"][("F.1", "pen-binary", "cql")]["n"] == 4 and full["common_tasks"] == ["door-binary", "pen-binary"]
+    assert "‡" not in tables.markdown(full)
+    # sac without door-binary: every column's aggregate is then over pen-binary alone, and the rows say so
+    fewer = [r for r in runs if not (r.parent.name == "door-binary" and r.name in ("sac0", "sac1", "cql0", "cql1", "cql2"))]
+    for seed in range(3):  # cql's door-binary runs unlike its pen-binary ones, so that an aggregate over both differs
+        fewer.append(write_run(tmp_path / "door-binary" / f"cql{seed}-low", "cql", "door-binary", seed, critic_lr=1e-4,
+                               success=[0.1] * 9))
+    table = tables.build([metrics.read_run(r) for r in fewer])
+    text = tables.markdown(table)
+    assert "| the 1 of 2 tasks every column has ‡: mean [95% CI] |" in text
+    assert "‡ aggregates over the tasks every column has (pen-binary); left out: door-binary" in text
+    assert table["aggregates"][("F.1", "cql")]["mean"] == pytest.approx(table["cells"][("F.1", "pen-binary", "cql")]["mean"])
 
 
 def test_tables_columns_best_cells_and_flags(tmp_path, capsys):
