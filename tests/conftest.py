@@ -49,6 +49,11 @@ def needs_dapg():
                               reason=f"needs the DAPG policies in {DAPG_DIR} (the project's shared/ folder; not in a user's clone)")
 
 
+# The longest a test waits for a subprocess: a guard against a hang, not a speed check (no test may fail on a machine
+# several times slower than this one; tests/README.md names the slowest tests and what each costs).
+HANG_S = 1800
+
+
 # Settings small enough for a smoke run of any algorithm file in a few seconds.
 TINY = dict(offline_steps=60, online_steps=120, warmup_steps=40, batch_size=32, num_critics=3, critic_hidden=(16, 16),
             actor_hidden=(16, 16), eval_every=60, eval_episodes=1, offline_eval_every=30, log_every=20,

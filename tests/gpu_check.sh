@@ -44,6 +44,7 @@ fi
 run_part() {  # run_part LIMIT_SECONDS TITLE COMMAND...
   local limit=$1 title=$2
   shift 2
+  [ -n "$smoke" ] && limit=0  # the cuts keep a GPU session inside its minutes; at toy sizes on a CPU (the test) none
   { echo "## $title"; echo "\$ $*"; } >>"$log"
   local t0=$SECONDS
   timeout "$limit" "$@" >>"$log" 2>"$work/stderr"

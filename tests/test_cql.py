@@ -15,7 +15,7 @@ import torch
 import cql
 import data
 import conftest
-from conftest import ROOT, TINY
+from conftest import HANG_S, ROOT, TINY
 from test_data import write_minari_for
 
 def tiny_args(tmp_path, name="run", **overrides) -> cql.Args:
@@ -176,7 +176,7 @@ def test_args_presets_and_flags():
 
 def test_help_shows_the_values_in_force():
     out = subprocess.run([sys.executable, str(ROOT / "algos" / "cql.py"), "--env", "kitchen-mixed", "--help"],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=HANG_S)
     assert out.returncode == 0
     assert "250000" in out.stdout and "512 512 512" in out.stdout
 

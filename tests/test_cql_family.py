@@ -19,7 +19,7 @@ import anchor
 import calql
 import cql
 import data
-from conftest import ALGO_FILES, ROOT, TINY, tiny_args
+from conftest import ALGO_FILES, HANG_S, ROOT, TINY, tiny_args
 from test_cql import read_evals, toy_batch
 from test_data import write_minari_for
 
@@ -149,11 +149,11 @@ def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, ki
     --act-before-update no picked action is pending at a checkpoint (they are written at episode ends)."""
     env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
     full = tmp_path / "full"
-    subprocess.run(_cli(algo, full, *flags), env=env, check=True, capture_output=True, timeout=300)
+    subprocess.run(_cli(algo, full, *flags), env=env, check=True, capture_output=True, timeout=HANG_S)
     killed = tmp_path / "killed"
     proc = subprocess.Popen(_cli(algo, killed, *flags), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoint = killed / "checkpoint.pt"
-    deadline = time.time() + 240
+    deadline = time.time() + HANG_S
     while time.time() < deadline and proc.poll() is None:
         if checkpoint.exists():
             try:
@@ -168,7 +168,7 @@ def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, ki
     proc.wait()
     assert 0 < state["step"] < (300 if kill_phase == "offline" else 700)
     subprocess.run([sys.executable, str(ALGOS / f"{algo}.py"), "--resume", str(killed)], env=env, check=True,
-                   capture_output=True, timeout=300)
+                   capture_output=True, timeout=HANG_S)
     assert read_evals(killed) == read_evals(full)
     final = [torch.load(run / "final.pt", weights_only=False)["agent"] for run in (full, killed)]
     assert_same_tensors(*final)
@@ -208,10 +208,10 @@ def test_openmp_threads_sleep_when_idle_unless_the_user_says_otherwise(algo):
     probe = (f"import sys; sys.path.insert(0, {str(ALGOS)!r}); import {algo}, os; "
              "print(os.environ['OMP_WAIT_POLICY'])")
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=HANG_S)
     assert out.stdout.strip() == "PASSIVE", out.stderr
     out = subprocess.run([sys.executable, "-c", probe], env={**env, "OMP_WAIT_POLICY": "ACTIVE"}, capture_output=True,
-                         text=True, timeout=120)
+                         text=True, timeout=HANG_S)
     assert out.stdout.strip() == "ACTIVE", out.stderr
     text = (ALGOS / f"{algo}.py").read_text()
     assert text.index('os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")') < text.index("import torch")

@@ -1,6 +1,5 @@
 """The task and dataset layer (algos/data.py, algos/make_dataset.py), all offline."""
 
-import time
 
 import h5py
 import numpy as np
@@ -211,12 +210,17 @@ def test_unknown_task_lists_valid_names():
 
 
 def test_missing_minari_dataset_fails_fast_and_explains(monkeypatch, minari_cache):
+    import minari
+
     monkeypatch.setattr(data, "_network_reachable", lambda *a, **k: False)
-    t0 = time.time()
+
+    def download_dataset(*args, **kwargs):  # the ~20 s of retries that the network check is there to skip
+        raise AssertionError("tried to download without a network")
+
+    monkeypatch.setattr(minari, "download_dataset", download_dataset)
     with pytest.raises(data.DatasetError) as err:
         data.load_dataset("kitchen-mixed")
     msg = str(err.value)
-    assert time.time() - t0 < 5
     assert "D4RL/kitchen/mixed-v2" in msg and str(minari_cache) in msg
     assert "minari download D4RL/kitchen/mixed-v2" in msg
     assert "--dataset PATH.hdf5" in msg
@@ -225,10 +229,19 @@ def test_missing_minari_dataset_fails_fast_and_explains(monkeypatch, minari_cach
     assert "python algos/make_dataset.py door-binary" in str(err.value) and ".npy" in str(err.value)
 
 
-def test_network_check_answers_within_seconds():
-    t0 = time.time()
-    data._network_reachable("huggingface.co", timeout=3.0)
-    assert time.time() - t0 < 10
+def test_network_check_is_one_connection_with_a_timeout(monkeypatch):
+    """One socket connection bounded by its timeout (3 s), not the hf client's retries; measured without a clock."""
+    import socket
+
+    tried = []
+
+    def create_connection(address, timeout=None):
+        tried.append((address, timeout))
+        raise OSError("network unreachable")
+
+    monkeypatch.setattr(socket, "create_connection", create_connection)
+    assert data._network_reachable("huggingface.co", timeout=3.0) is False
+    assert tried == [(("huggingface.co", 443), 3.0)]
 
 
 def test_hdf5_missing_key_and_wrong_shape(tmp_path):

@@ -12,7 +12,7 @@ import torch
 
 import cql
 import data
-from conftest import ALGO_FILES, ROOT, tiny_args
+from conftest import ALGO_FILES, HANG_S, ROOT, tiny_args
 
 # a value outside each domain of FLAG_DOMAINS
 BAD = {"int >= 2": 1, "int >= 1": 0, "int >= 0": -1, "> 0": 0.0, ">= 0": -1.0, "in [0, 1]": 1.5, "in (0, 1]": 0.0,
@@ -128,7 +128,7 @@ def test_the_command_line_refuses_with_exit_status_2_and_no_run_directory(tmp_pa
                         ("cql", ["--offline-ratio", "1.5"]), ("cql", ["--utd", "0"])):
         run_dir = tmp_path / algo
         done = subprocess.run([sys.executable, str(ROOT / "algos" / f"{algo}.py"), *flags, "--run-dir", str(run_dir)],
-                              capture_output=True, text=True, timeout=120)
+                              capture_output=True, text=True, timeout=HANG_S)
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith(f"error: {' '.join(flags)}: must be"), lines
         assert "Traceback" not in done.stderr and not run_dir.exists()

@@ -18,7 +18,7 @@ import torch
 
 import data
 from checkpoint_hash import agent_hash
-from conftest import ROOT, tiny_args
+from conftest import HANG_S, ROOT, tiny_args
 from test_cql import read_evals
 from test_cql_family import _cli, assert_same_tensors
 
@@ -26,7 +26,7 @@ ALGOS = ROOT / "algos"
 
 
 def run_cli(*argv, env=None):
-    return subprocess.run([sys.executable, *map(str, argv)], env=env, capture_output=True, text=True, timeout=600)
+    return subprocess.run([sys.executable, *map(str, argv)], env=env, capture_output=True, text=True, timeout=HANG_S)
 
 
 def one_line_refusal(done, says):
@@ -132,7 +132,7 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
     env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
     long = ["--offline-steps", "1500"] if phase == "offline" else []
     full = tmp_path / "full"
-    subprocess.run(_cli(algo, full, *long), env=env, check=True, capture_output=True, timeout=600)
+    subprocess.run(_cli(algo, full, *long), env=env, check=True, capture_output=True, timeout=HANG_S)
     stopped = tmp_path / "stopped"
     proc = subprocess.Popen(_cli(algo, stopped, *long, *(["--online-steps", "500"] if lengthen else [])), env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -141,7 +141,7 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
             proc.send_signal(signum)
             break
     out = proc.stdout.read()
-    assert proc.wait(timeout=600) == 128 + signum, out[-2000:]
+    assert proc.wait(timeout=HANG_S) == 128 + signum, out[-2000:]
     assert f"{signum.name}: stopped at {phase} step" in out and f"--resume {stopped}" in out, out[-2000:]
     state = torch.load(stopped / "checkpoint.pt", weights_only=False)["state"]
     assert state["phase"] == phase and 0 < state["step"] < (1500 if phase == "offline" else 500), state

@@ -10,7 +10,7 @@ import torch
 
 import cql
 import data
-from conftest import ALGO_FILES, tiny_args
+from conftest import ALGO_FILES, HANG_S, tiny_args
 from test_cql import toy_batch
 
 
@@ -169,7 +169,7 @@ def test_the_prepared_gpu_check_runs_every_part_at_toy_sizes(tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHON": sys.executable}
     done = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(out), "--smoke"], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=HANG_S)
     log = (out / "gpu_check.txt").read_text()
     assert done.returncode == 0 and "(exit" not in log, log[-3000:]
     titles = [line for line in log.splitlines() if line.startswith("## ")]
@@ -177,5 +177,5 @@ def test_the_prepared_gpu_check_runs_every_part_at_toy_sizes(tmp_path):
     assert log.count("ms per step") == 4 and log.count("plain bmm") == 2  # two orders, two alone; two update rows
     assert (out / "anchor_pointmaze_evals.csv").read_text().startswith("phase,step")
     bad = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(tmp_path / "bad"), "--smoke", "nope"],
-                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=HANG_S)
     assert bad.returncode == 2 and "unknown part 'nope'" in bad.stdout

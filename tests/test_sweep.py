@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import sweep
-from conftest import ROOT
+from conftest import HANG_S, ROOT
 
 GRIDS = ROOT / "algos" / "grids"
 
@@ -160,7 +160,7 @@ def test_dry_run_prints_every_command_in_order_with_its_dependency(tmp_path):
 def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resumes_a_killed_one(pointmaze_data,
                                                                                                 tmp_path):
     grid = write_grid(tmp_path)
-    out = launch(grid, "--max-parallel", "2", timeout=300)
+    out = launch(grid, "--max-parallel", "2", timeout=HANG_S)
     assert out.returncode == 0, out.stdout + out.stderr
     jobs = sweep.load_grid(grid)
     offline, cql_run, anchor_run = (j.run_dir for j in jobs)
@@ -169,7 +169,7 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     assert loaded == {str(offline / "offline.pt")}
     stamps = {p: p.stat().st_mtime_ns for p in tmp_path.glob("runs/pointmaze-umaze/**/*") if p.is_file()}
 
-    again = launch(grid, "--max-parallel", "2", timeout=120)
+    again = launch(grid, "--max-parallel", "2", timeout=HANG_S)
     assert again.returncode == 0 and "3 of 3 jobs already finished; 0 to run" in again.stdout
     assert stamps == {p: p.stat().st_mtime_ns for p in tmp_path.glob("runs/pointmaze-umaze/**/*")
                       if p.is_file()}  # no run file written or added
@@ -180,14 +180,14 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     pid_file = run_dir.parent / f"{run_dir.name}.pid"
-    deadline = time.time() + 120
+    deadline = time.time() + HANG_S
     while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     time.sleep(1.0)
     run_pid = int(pid_file.read_text())
     proc.send_signal(signal.SIGTERM)
-    assert "interrupted: the same command continues" in proc.communicate(timeout=60)[0]
-    for _ in range(100):  # the run stops with the sweep instead of going on unwatched
+    assert "interrupted: the same command continues" in proc.communicate(timeout=HANG_S)[0]
+    for _ in range(HANG_S * 10):  # the run stops with the sweep instead of going on unwatched
         try:
             os.kill(run_pid, 0)
         except ProcessLookupError:
@@ -198,7 +198,7 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
         pytest.fail("the run outlived its stopped sweep")
     assert (run_dir / "config.json").exists() and not (run_dir / "final.pt").exists()
     assert "interrupted: resumes" in launch(grid, "--dry-run").stdout
-    out = launch(grid, timeout=300)
+    out = launch(grid, timeout=HANG_S)
     assert out.returncode == 0, out.stdout + out.stderr
     log = (run_dir.parent / f"{run_dir.name}.log").read_text()
     assert f"--resume {run_dir}" in log and "resumed from" in log and (run_dir / "final.pt").exists()
@@ -223,7 +223,7 @@ def test_a_failed_run_shows_its_own_error_and_a_locked_run_is_not_resumed(pointm
 
     grid = write_grid(tmp_path, algos=("sac",))
     grid.write_text(grid.read_text().replace("[algo.sac]\n", f"[algo.sac]\nmaze-goal = [0, 0]\n"))
-    out = launch(grid, timeout=300)
+    out = launch(grid, timeout=HANG_S)
     assert out.returncode == 1 and "FAILED sac/default" in out.stdout, out.stdout
     assert "| error: --maze-start / --maze-goal: cell (0, 0) is a wall" in out.stdout, out.stdout
 
@@ -236,7 +236,7 @@ def test_a_failed_run_shows_its_own_error_and_a_locked_run_is_not_resumed(pointm
         lock.flush()
         fcntl.flock(lock, fcntl.LOCK_EX)
         assert "still being written by process 12345: skipped" in launch(grid, "--dry-run").stdout
-        out = launch(grid, timeout=120)
+        out = launch(grid, timeout=HANG_S)
     assert out.returncode == 1 and f"process 12345 is still writing {run_dir}" in out.stdout, out.stdout
     assert (run_dir / "config.json").read_text() == "{}" and not (run_dir.parent / f"{run_dir.name}.log").exists()
 
@@ -248,13 +248,13 @@ def test_a_sweep_killed_with_sigkill_leaves_no_run_behind(pointmaze_data, tmp_pa
     proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     pid_file = run_dir.parent / f"{run_dir.name}.pid"
-    deadline = time.time() + 120
+    deadline = time.time() + HANG_S
     while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     run_pid = int(pid_file.read_text())
     proc.kill()
     proc.wait()
-    for _ in range(600):
+    for _ in range(HANG_S * 10):
         try:
             os.kill(run_pid, 0)
         except ProcessLookupError:
@@ -265,5 +265,5 @@ def test_a_sweep_killed_with_sigkill_leaves_no_run_behind(pointmaze_data, tmp_pa
         pytest.fail("the run outlived its killed sweep")
     log = (run_dir.parent / f"{run_dir.name}.log").read_text()
     assert "SIGTERM: stopped at online step" in log and not (run_dir / "final.pt").exists(), log[-2000:]
-    out = launch(grid, timeout=300)
+    out = launch(grid, timeout=HANG_S)
     assert out.returncode == 0 and (run_dir / "final.pt").exists(), out.stdout
