@@ -27,9 +27,10 @@ import signal
 import sys
 import threading
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, NoReturn, Optional
+from typing import Annotated, Literal, NoReturn, Optional
 
 # Before torch loads OpenMP: idle OpenMP threads sleep instead of spin-waiting, so that runs side by side
 # do not slow each other down (36x measured on 2 cores; tests/README.md). A value the user set wins.
@@ -49,147 +50,105 @@ STARTS_FROM = ("cql", "anchor", "calql", "porl", "wsrl")  # --load-offline: any 
 
 
 # ---- config ----
+# This file's flags and presets: the shared fields first, in the same order in every file, then the method's.
+NonNegInt = Annotated[int, "int >= 0"]  # each numeric flag's domain rides on its type (tyro ignores it)
+PosInt = Annotated[int, "int >= 1"]
+Positive = Annotated[float, "> 0"]
+NonNeg = Annotated[float, ">= 0"]
+Unit = Annotated[float, "in [0, 1]"]
+
+
 @dataclass
 class Args:
     # GENERAL
-    env: str = "pointmaze-umaze"
-    """task name; `python algos/data.py` lists the 12 tasks"""
-    seed: int = 0
-    """seed of torch, the batches and the env resets"""
-    dataset: Optional[str] = None
-    """Minari id, D4RL .hdf5 path or AWAC .npy paths (comma-separated); default: the task's dataset"""
-    run_dir: Optional[str] = None
-    """where the run writes its files; default runs/{env}__{algo}__s{seed}__{time}"""
+    env: str = "pointmaze-umaze"  # task name; `python algos/data.py` lists the 12 tasks
+    seed: NonNegInt = 0  # seed of torch, the batches and the env resets
+    dataset: Optional[str] = None  # Minari id, D4RL .hdf5 or AWAC .npy paths (comma-separated); default the task's
+    run_dir: Optional[str] = None  # where the run writes its files; default runs/{env}__{algo}__s{seed}__{time}
     resume: Optional[str] = None
-    """RUN_DIR of an interrupted run to continue from its last checkpoint, with the settings of its config.json; of
-    the other flags only --online-steps (to lengthen an unfinished run), --device, --threads, --checkpoint-every,
-    --log-every, --track and --wandb-project apply to it, and any other that differs from the run's is refused"""
-    overwrite: bool = False
-    """with --run-dir: replace the files of a run already there (without it, a --run-dir holding files is refused)"""
-    load_offline: Optional[str] = None
-    """an offline.pt to start from: skips the offline phase"""
-    device: str = "auto"
-    """torch device; auto picks cuda when available"""
-    compile: bool = False
-    """torch.compile the update step"""
-    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"
-    """torch.compile mode with --compile; reduce-overhead replays the update as a CUDA graph (capturable Adam)"""
-    act_before_update: bool = False
-    """online: act from the policy one update older, before that update, so that on a GPU the env step overlaps it"""
-    threads: int = 0
-    """CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N"""
-    track: bool = False
-    """also log to Weights & Biases (needs `pip install wandb`)"""
-    wandb_project: str = "anchor-o2o"
-    """W&B project, with --track"""
-    maze_start: Optional[tuple[int, int]] = None
-    """maze tasks: (row, column) of the fixed start cell online and in evaluation; default the task's"""
-    maze_goal: Optional[tuple[int, int]] = None
-    """maze tasks: (row, column) of the fixed goal cell; default the task's (a pair far apart)"""
+    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only --online-steps
+    (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project may differ from it"""
+    overwrite: bool = False  # with --run-dir: replace a run's files (else a --run-dir that holds files is refused)
+    load_offline: Optional[str] = None  # an offline.pt to start from: skips the offline phase
+    device: str = "auto"  # torch device; auto picks cuda when available
+    compile: bool = False  # torch.compile the update step
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"  # reduce-overhead: a CUDA graph
+    act_before_update: bool = False  # online: act before the update, so that on a GPU the env step overlaps it
+    threads: NonNegInt = 0  # CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N
+    track: bool = False  # also log to Weights & Biases (needs `pip install wandb`)
+    wandb_project: str = "anchor-o2o"  # W&B project, with --track
+    maze_start: Optional[tuple[NonNegInt, NonNegInt]] = None  # maze start cell (row, column); default the task's
+    maze_goal: Optional[tuple[NonNegInt, NonNegInt]] = None  # (row, column) of the maze's goal cell; default the task's
     # TRAINING
-    offline_steps: int = 10_000
-    """offline gradient steps (0: none, the online phase starts from the initialisation)"""
-    online_steps: int = 15_000
-    """online env steps (the warm-up included; 0: the offline phase only)"""
-    batch_size: int = 256
-    """transitions per gradient step"""
-    utd: int = 1
+    offline_steps: NonNegInt = 10_000  # offline gradient steps (0: none, online starts from the initialisation)
+    online_steps: NonNegInt = 15_000  # online env steps (the warm-up included; 0: the offline phase only)
+    batch_size: PosInt = 256  # transitions per gradient step
+    utd: PosInt = 1
     """critic steps per online env step (update-to-data ratio); above 1 as WSRL's update_high_utd: one batch of utd x
     --batch-size split into utd minibatches, a critic step on each, then one actor step on the whole batch"""
-    gamma: float = 0.99
-    """discount"""
-    tau: float = 0.005
-    """target network soft-update rate"""
-    actor_lr: float = 1e-4
-    """actor Adam learning rate"""
-    critic_lr: float = 3e-4
-    """critic Adam learning rate"""
-    online_actor_lr: Optional[float] = None
-    """actor learning rate from the start of the online phase (default --actor-lr; thesis Fig. 3.3)"""
-    online_critic_lr: Optional[float] = None
-    """critic learning rate from the start of the online phase (default --critic-lr; thesis Fig. 3.3)"""
-    temperature_lr: float = 1e-4
-    """entropy temperature Adam learning rate"""
-    init_temperature: float = 1.0
-    """initial entropy temperature (target entropy is -|A|)"""
+    gamma: Unit = 0.99  # discount
+    tau: Annotated[float, "in (0, 1]"] = 0.005  # target network soft-update rate
+    actor_lr: Positive = 1e-4  # actor Adam learning rate
+    critic_lr: Positive = 3e-4  # critic Adam learning rate
+    online_actor_lr: Optional[Positive] = None  # actor learning rate online (default --actor-lr; thesis Fig. 3.3)
+    online_critic_lr: Optional[Positive] = None  # critic learning rate online (default --critic-lr; thesis Fig. 3.3)
+    temperature_lr: Positive = 1e-4  # entropy temperature Adam learning rate
+    init_temperature: Positive = 1.0  # initial entropy temperature (target entropy is -|A|)
     # NETWORK
-    num_critics: int = 2
-    """Q-ensemble size"""
-    critic_hidden: tuple[int, ...] = (128, 128)
-    """hidden sizes of each critic member (LayerNorm + ReLU)"""
-    actor_hidden: tuple[int, ...] = (256, 256)
-    """hidden sizes of the actor (LayerNorm + ReLU)"""
-    critic_layernorm: bool = True
-    """LayerNorm in the critic's hidden layers (--no-critic-layernorm: without; thesis Fig. 3.3)"""
-    actor_layernorm: bool = True
-    """LayerNorm in the actor's hidden layers (--no-actor-layernorm: without; thesis Fig. 3.3)"""
+    num_critics: Annotated[int, "int >= 2"] = 2  # Q-ensemble size
+    critic_hidden: tuple[PosInt, ...] = (128, 128)  # hidden sizes of each critic member (LayerNorm + ReLU)
+    actor_hidden: tuple[PosInt, ...] = (256, 256)  # hidden sizes of the actor (LayerNorm + ReLU)
+    critic_layernorm: bool = True  # LayerNorm in the critic's hidden layers (thesis Fig. 3.3: without)
+    actor_layernorm: bool = True  # LayerNorm in the actor's hidden layers (thesis Fig. 3.3: without)
     std_parameterization: Literal["exp", "uniform"] = "exp"
     """policy std: exp, a state-dependent log-std head; uniform, one learned log-std per action dimension (WSRL:
     antmaze and IQL uniform, adroit and kitchen exp); either way clipped to [1e-5, 10] as WSRL's"""
-    kernel_scale_final: Optional[float] = None
+    kernel_scale_final: Optional[Positive] = None
     """initial gain of the last hidden layer of actor and critics: orthogonal, zero bias (WSRL's kernel_scale_final:
     1e-2 on antmaze and adroit, unset on kitchen); None: PyTorch's default initialisation"""
     # LOGGING
-    eval_every: int = 2_500
-    """online env steps between evaluations (and one at online step 0)"""
-    eval_episodes: int = 10
-    """episodes per evaluation (deterministic actions, separate eval env)"""
-    eval_envs: int = 0
+    eval_every: PosInt = 2_500  # online env steps between evaluations (and one at online step 0)
+    eval_episodes: PosInt = 10  # episodes per evaluation (deterministic actions, separate eval env)
+    eval_envs: NonNegInt = 0
     """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free, at
     most --eval-episodes; 1: one after the other in this process); the results are the same"""
-    offline_eval_every: int = 5_000
-    """offline gradient steps between evaluations during pretraining (0: none)"""
-    log_every: int = 1_000
-    """steps between TensorBoard scalars and the progress line"""
-    checkpoint_every: int = 5_000
-    """steps between resumable checkpoints (online: at the next episode end)"""
-    save_offline_every: int = 0
+    offline_eval_every: NonNegInt = 5_000  # offline gradient steps between evaluations during pretraining (0: none)
+    log_every: PosInt = 1_000  # steps between TensorBoard scalars and the progress line
+    checkpoint_every: PosInt = 5_000  # steps between resumable checkpoints (online: at the next episode end)
+    save_offline_every: NonNegInt = 0
     """offline gradient steps between kept offline checkpoints offline_{step}.pt, each loadable with
     --load-offline: fine-tuning from policies of different quality (thesis Fig. 5.6); 0: offline.pt only"""
     diagnostics: bool = False
     """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every --log-every
     steps to diagnostics.csv, and keep actor and critic snapshots for SQOR / SQOG (plots/diagnostics.py)"""
-    snapshot_every: int = 1_000
-    """with --diagnostics: online steps between actor + critic snapshots (diagnostics/step_{t}.pt)"""
-    snapshot_until: int = 30_000
-    """with --diagnostics: the last online step with a snapshot (the thesis's first 30K; final.pt is the last)"""
+    snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots (diagnostics/step_{t}.pt)
+    snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the thesis's 30K)
     # CQL SPECIFIC
-    alpha_off: float = 5.0
-    """CQL penalty weight offline"""
-    alpha_on: float = 0.0
-    """CQL penalty weight online (PORL: 0, plain SAC)"""
-    cql_n_actions: int = 4
-    """actions per state of each kind (uniform, current policy, next-state policy) in the logsumexp"""
-    cql_importance_sample: bool = True
-    """importance-sampled logsumexp (subtract the log-density of each sampled action)"""
-    cql_temperature: float = 1.0
-    """temperature of the logsumexp"""
+    alpha_off: NonNeg = 5.0  # CQL penalty weight offline
+    alpha_on: NonNeg = 0.0  # CQL penalty weight online (PORL: 0, plain SAC)
+    cql_n_actions: PosInt = 4  # actions per state of each kind (uniform, policy, next-state policy) in the logsumexp
+    cql_importance_sample: bool = True  # importance-sampled logsumexp (subtract the log-density of each sampled action)
+    cql_temperature: Positive = 1.0  # temperature of the logsumexp
     cql_lagrange: bool = False
     """the CQL weight is a Lagrange multiplier (init 1) on the gap, in alpha's place; alpha > 0 only turns the term
     on (antmaze; WSRL's cql_autotune_alpha)"""
-    cql_target_gap: float = 0.8
-    """target of the logsumexp - Q(data) gap, with --cql-lagrange"""
-    cql_multiplier_lr: float = 3e-4
-    """Adam learning rate of the CQL Lagrange multiplier, with --cql-lagrange (WSRL's cql_alpha_lagrange optimiser)"""
+    cql_target_gap: Annotated[float, "finite"] = 0.8  # target of the logsumexp - Q(data) gap, with --cql-lagrange
+    cql_multiplier_lr: Positive = 3e-4  # Adam rate of the Lagrange multiplier (WSRL's cql_alpha_lagrange optimiser)
     max_target_backup: bool = False
     """TD target: max over cql_n_actions next actions of the min over 2 target members (every paper domain, as
     WSRL's cql_max_target_backup)"""
-    critic_shift_alpha: float = 0.0
+    critic_shift_alpha: NonNeg = 0.0
     """alpha_KL of Eq. 3.5: online, the critic loss adds alpha_KL E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .))
     to the frozen offline critic (0: off)"""
-    critic_shift_actions: int = 10
-    """fixed uniform actions (drawn once from --seed) that, with the data action, make the softmax's action set"""
-    offline_ratio: float = 0.0
-    """share of offline transitions in online batches (0: no offline replay, the thesis's setting)"""
+    critic_shift_actions: PosInt = 10  # fixed uniform actions (from --seed) joining the data action in the softmax
+    offline_ratio: Unit = 0.0  # share of offline transitions in online batches (0: no offline replay, the thesis's)
     # PORL SPECIFIC (project choices: the pre-sample stage is as long as ANCHOR's and WSRL's warm-up, so their
     # actors start to move at the same online step; at UTD 4 the new critic takes 4 TD steps per env step to
     # catch up with the pretrained policy; epsilon 0.1 widens the data around its actions)
-    presample_steps: int = 5_000
+    presample_steps: NonNegInt = 5_000
     """pre-sample stage: online env steps in which the new critic alone learns (ANCHOR's and WSRL's warm-up)"""
-    presample_utd: int = 4
-    """critic TD steps per env step in the pre-sample stage"""
-    epsilon: float = 0.1
-    """pre-sample stage: probability of a uniform random action instead of a policy sample"""
+    presample_utd: PosInt = 4  # critic TD steps per env step in the pre-sample stage
+    epsilon: Unit = 0.1  # pre-sample stage: probability of a uniform random action instead of a policy sample
     keep_temperature: bool = True
     """online: keep the pretrained entropy temperature, matched to the actor's entropy; --no-keep-temperature resets
     it to --init-temperature with the critic (project choice: PORL's paper text was not readable here)"""
@@ -226,129 +185,9 @@ def preset(env: str) -> Args:
     return Args(env=env, **{**PRESETS[task.domain], **TASK_PRESETS.get(env, {})})
 
 
-FLAG_DOMAINS = {  # what each numeric flag accepts (DOMAIN_TESTS); check_flags refuses anything else
-    "seed": "int >= 0", "threads": "int >= 0", "maze_start": "int >= 0", "maze_goal": "int >= 0",
-    "offline_steps": "int >= 0", "online_steps": "int >= 0", "batch_size": "int >= 1", "utd": "int >= 1",
-    "gamma": "in [0, 1]", "tau": "in (0, 1]", "actor_lr": "> 0", "critic_lr": "> 0", "online_actor_lr": "> 0",
-    "online_critic_lr": "> 0", "temperature_lr": "> 0", "init_temperature": "> 0",
-    "num_critics": "int >= 2", "critic_hidden": "int >= 1", "actor_hidden": "int >= 1", "kernel_scale_final": "> 0",
-    "eval_every": "int >= 1", "eval_episodes": "int >= 1", "eval_envs": "int >= 0", "offline_eval_every": "int >= 0",
-    "log_every": "int >= 1", "checkpoint_every": "int >= 1", "save_offline_every": "int >= 0",
-    "snapshot_every": "int >= 1", "snapshot_until": "int >= 0",
-    "alpha_off": ">= 0", "alpha_on": ">= 0", "cql_n_actions": "int >= 1", "cql_temperature": "> 0",
-    "cql_target_gap": "finite", "cql_multiplier_lr": "> 0", "critic_shift_alpha": ">= 0",
-    "critic_shift_actions": "int >= 1", "offline_ratio": "in [0, 1]",
-    "presample_steps": "int >= 0", "presample_utd": "int >= 1", "epsilon": "in [0, 1]",
-}
-DOMAIN_TESTS = {  # domain: (test of one value, what the refusal says is allowed)
-    "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
-    "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
-    "> 0": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
-    ">= 0": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
-    "in [0, 1]": (lambda v: 0 <= v <= 1, "in [0, 1]"),
-    "in (0, 1]": (lambda v: 0 < v <= 1, "in (0, 1]"), "in (0, 1)": (lambda v: 0 < v < 1, "in (0, 1)"),
-    "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)"), "finite": (math.isfinite, "a finite number")}
-
-
-def refuse(message: str) -> NoReturn:
-    """Bad input: one line on stderr and tyro's exit status 2 (every refusal), before anything is loaded or written
-    where it can be known then."""
-    print(f"error: {message}", file=sys.stderr)
-    refusal = SystemExit(message)  # the message for a caller that catches it; the exit status stays 2
-    refusal.code = 2
-    raise refusal
-
-
-def check_domains(args: Args) -> None:
-    """Every numeric flag inside its FLAG_DOMAINS entry (each value of a tuple, and a tuple not empty: a network of no
-    hidden layer is not one of the thesis's), or a one-line refusal."""
-    for name, domain in FLAG_DOMAINS.items():
-        value = getattr(args, name)
-        if value == ():
-            refuse(f"--{name.replace('_', '-')}: needs at least one value")
-        values = value if isinstance(value, tuple) else () if value is None else (value,)
-        test, allowed = DOMAIN_TESTS[domain]
-        if not all(test(v) for v in values):
-            shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
-            refuse(f"--{name.replace('_', '-')} {shown}: must be {allowed}")
-
-
-def check_flags(args: Args) -> None:
-    """The flags' domains, then the flags that must agree with each other."""
-    check_domains(args)
-    if args.online_steps and args.presample_steps > args.online_steps:
-        refuse(f"--presample-steps {args.presample_steps} exceeds --online-steps {args.online_steps}: the actor would "
-               "never be trained (equal: a run that trains the new critic only)")
-    if 0 < args.online_steps < args.batch_size:
-        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size}: no online update would run "
-               "(updates start once the online buffer holds a batch)")
-
-
-RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every", "log_every", "track", "wandb_project"}
-
-
-def passed_flags(argv: list[str]) -> set[str]:
-    """The Args fields named on the command line (--x-y, --x-y=v, --no-x-y)."""
-    names = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}
-    return {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in names}
-
-
-def resolve_args(argv: list[str] | None = None) -> Args:
-    """Parse flags over the preset of --env, so that --help shows the values in force."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    env = Args.env
-    for k, a in enumerate(argv):
-        if a == "--env" and k + 1 < len(argv):
-            env = argv[k + 1]
-        elif a.startswith("--env="):
-            env = a.split("=", 1)[1]
-    if env not in data.TASKS:
-        refuse(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
-    args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
-    if args.resume:  # an interrupted run continues with the settings it started with
-        if not (Path(args.resume) / "config.json").exists():
-            refuse(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
-        try:
-            config = json.loads((Path(args.resume) / "config.json").read_text())
-        except json.JSONDecodeError as e:
-            refuse(f"--resume {args.resume}: its config.json is not valid JSON ({e})")
-        made_by = config.pop("algo", None)
-        if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
-            refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
-                   f"with python algos/{made_by}.py --resume {args.resume}")
-        unknown = sorted(set(config) - {f.name for f in dataclasses.fields(Args)})
-        if unknown:
-            refuse(f"--resume {args.resume}: its config.json has flags this {ALGO}.py does not know "
-                   f"({', '.join(unknown)}): written by another version")
-        for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
-            config[key] = tuple(config[key]) if config[key] is not None else None
-        passed = passed_flags(argv)
-        resumed = Args(**{**config, "resume": args.resume, "device": args.device, "threads": args.threads,
-                          **{k: getattr(args, k) for k in RESUME_FLAGS & passed}})
-        changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
-        if changed:
-            refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so "
-                   + ", ".join(f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {getattr(resumed, k)})"
-                               for k in changed)
-                   + " cannot apply; start a new run with a fresh --run-dir (--help: what --resume takes)")
-        args = resumed
-    return args
-
-
-def torch_device(args: Args) -> torch.device:
-    """--device (auto: cuda when there is one), with torch's CPU threads set from --threads."""
-    # torch may count more threads than the cores this process can use
-    torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
-    try:
-        device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
-    except RuntimeError:
-        refuse(f"--device {args.device}: not a torch device (auto, cpu, cuda, cuda:N)")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        refuse(f"--device {args.device}: this machine has no CUDA device torch can use; pass --device cpu (or auto)")
-    return device
-
 
 # ---- networks ----
+# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
 LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's std clip (wsrl/networks/actor_critic_nets.py)
 LAYERNORM_EPS = 1e-6  # flax's LayerNorm (torch's default 1e-5 shifts the small-init last hidden layer's output)
 
@@ -438,22 +277,20 @@ class CriticEnsemble(nn.Module):
 
         detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta).
         """
-        params = [list(p) for p in (self.weights, self.biases, self.norm_scales, self.norm_shifts)]
-        if members is not None:
-            params = [[p[members] for p in group] for group in params]
-        head = [self.head.weight, self.head.bias]
-        if detach_params:
-            params, head = [[p.detach() for p in group] for group in params], [p.detach() for p in head]
-        weights, biases, scales, shifts = params
+        def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the selected members', maybe detached
+            param = param[members] if stacked and members is not None else param
+            return param.detach() if detach_params else param
+
         x = torch.cat([obs, action], -1)
         x = x.unsqueeze(0).expand(self.num_critics if members is None else len(members), *x.shape)  # [M, N, in]
-        for k, (w, b) in enumerate(zip(weights, biases)):
-            x = torch.baddbmm(b, x, w)  # [M, N, hidden]
-            if k < len(scales):
-                x = torch.addcmul(shifts[k], F.layer_norm(x, x.shape[-1:], eps=LAYERNORM_EPS), scales[k]).relu_()
+        for k, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(use(bias), x, use(weight))  # [M, N, hidden]
+            if k < len(self.norm_scales):
+                x = F.layer_norm(x, x.shape[-1:], eps=LAYERNORM_EPS)
+                x = torch.addcmul(use(self.norm_shifts[k]), x, use(self.norm_scales[k])).relu_()
             else:  # a hidden layer without LayerNorm
                 x = x.relu_()
-        return F.linear(x, *head).squeeze(-1)
+        return F.linear(x, use(self.head.weight, stacked=False), use(self.head.bias, stacked=False)).squeeze(-1)
 
     def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
                         members: torch.Tensor | None = None) -> torch.Tensor:
@@ -506,6 +343,7 @@ def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> 
 
 
 # ---- algorithm ----
+# The method: its losses and update steps (CQL's here are shared by the CQL family; algos/README.md).
 # An update follows WSRL's (wsrl/agents/sac.py, cql.py, common/common.py): each loss draws its own random numbers
 # and every gradient is taken at the parameters before the update; online at --utd > 1, one batch of utd minibatches
 # takes utd critic steps, then actor, temperature and multiplier take one step on the whole batch.
@@ -716,6 +554,7 @@ def explore_action(actor: Actor, obs: np.ndarray, epsilon: float, device: torch.
 
 
 # ---- replay and evaluation ----
+# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
 class ReplayBuffer:
     """Transitions as preallocated tensors on the device, one per column; batches are drawn with torch.randint."""
 
@@ -811,6 +650,126 @@ def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | dat
 
 
 # ---- checkpoints and logging ----
+# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
+# Flag checks and --resume: run by main before anything loads (Args and the presets are at the top).
+DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
+    "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
+    "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
+    "> 0": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+    ">= 0": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "in [0, 1]": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    "in (0, 1]": (lambda v: 0 < v <= 1, "in (0, 1]"), "in (0, 1)": (lambda v: 0 < v < 1, "in (0, 1)"),
+    "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)"), "finite": (math.isfinite, "a finite number")}
+
+
+def refuse(message: str) -> NoReturn:
+    """Bad input: one line on stderr and tyro's exit status 2 (every refusal), before anything is loaded or written
+    where it can be known then."""
+    print(f"error: {message}", file=sys.stderr)
+    refusal = SystemExit(message)  # the message for a caller that catches it; the exit status stays 2
+    refusal.code = 2
+    raise refusal
+
+
+def flag_domains() -> dict[str, str]:
+    """Each numeric flag's domain (a DOMAIN_TESTS key), read from the Annotated types of Args."""
+    def domain(hint) -> str | None:
+        if typing.get_origin(hint) is Annotated:
+            return hint.__metadata__[0]
+        return next((d for d in map(domain, typing.get_args(hint)) if d), None)
+
+    return {name: d for name, hint in typing.get_type_hints(Args, include_extras=True).items() if (d := domain(hint))}
+
+
+def check_domains(args: Args) -> None:
+    """Every numeric flag inside its domain (each value of a tuple, and a tuple not empty: a network of no
+    hidden layer is not one of the thesis's), or a one-line refusal."""
+    for name, domain in flag_domains().items():
+        value = getattr(args, name)
+        if value == ():
+            refuse(f"--{name.replace('_', '-')}: needs at least one value")
+        values = value if isinstance(value, tuple) else () if value is None else (value,)
+        test, allowed = DOMAIN_TESTS[domain]
+        if not all(test(v) for v in values):
+            shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
+            refuse(f"--{name.replace('_', '-')} {shown}: must be {allowed}")
+
+
+def check_flags(args: Args) -> None:
+    """The flags' domains, then the flags that must agree with each other."""
+    check_domains(args)
+    if args.online_steps and args.presample_steps > args.online_steps:
+        refuse(f"--presample-steps {args.presample_steps} exceeds --online-steps {args.online_steps}: the actor would "
+               "never be trained (equal: a run that trains the new critic only)")
+    if 0 < args.online_steps < args.batch_size:
+        refuse(f"--online-steps {args.online_steps} is below --batch-size {args.batch_size}: no online update would run "
+               "(updates start once the online buffer holds a batch)")
+
+
+RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every", "log_every", "track", "wandb_project"}
+
+
+def passed_flags(argv: list[str]) -> set[str]:
+    """The Args fields named on the command line (--x-y, --x-y=v, --no-x-y)."""
+    names = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}
+    return {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in names}
+
+
+def resolve_args(argv: list[str] | None = None) -> Args:
+    """Parse flags over the preset of --env, so that --help shows the values in force."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    env = Args.env
+    for k, a in enumerate(argv):
+        if a == "--env" and k + 1 < len(argv):
+            env = argv[k + 1]
+        elif a.startswith("--env="):
+            env = a.split("=", 1)[1]
+    if env not in data.TASKS:
+        refuse(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
+    args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
+    if args.resume:  # an interrupted run continues with the settings it started with
+        if not (Path(args.resume) / "config.json").exists():
+            refuse(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
+        try:
+            config = json.loads((Path(args.resume) / "config.json").read_text())
+        except json.JSONDecodeError as e:
+            refuse(f"--resume {args.resume}: its config.json is not valid JSON ({e})")
+        made_by = config.pop("algo", None)
+        if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
+            refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
+                   f"with python algos/{made_by}.py --resume {args.resume}")
+        unknown = sorted(set(config) - {f.name for f in dataclasses.fields(Args)})
+        if unknown:
+            refuse(f"--resume {args.resume}: its config.json has flags this {ALGO}.py does not know "
+                   f"({', '.join(unknown)}): written by another version")
+        for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
+            config[key] = tuple(config[key]) if config[key] is not None else None
+        passed = passed_flags(argv)
+        resumed = Args(**{**config, "resume": args.resume, "device": args.device, "threads": args.threads,
+                          **{k: getattr(args, k) for k in RESUME_FLAGS & passed}})
+        changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
+        if changed:
+            refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so "
+                   + ", ".join(f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {getattr(resumed, k)})"
+                               for k in changed)
+                   + " cannot apply; start a new run with a fresh --run-dir (--help: what --resume takes)")
+        args = resumed
+    return args
+
+
+def torch_device(args: Args) -> torch.device:
+    """--device (auto: cuda when there is one), with torch's CPU threads set from --threads."""
+    # torch may count more threads than the cores this process can use
+    torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
+    try:
+        device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
+    except RuntimeError:
+        refuse(f"--device {args.device}: not a torch device (auto, cpu, cuda, cuda:N)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        refuse(f"--device {args.device}: this machine has no CUDA device torch can use; pass --device cpu (or auto)")
+    return device
+
+
 class NonFiniteLoss(RuntimeError):
     pass
 
@@ -1310,6 +1269,7 @@ class Logger:
 
 
 # ---- main ----
+# The method's loop, top to bottom: its lines that differ from cql.py's are the method.
 def main(args: Args) -> Path:
     check_flags(args)  # a bad flag is refused before anything loads
     device = torch_device(args)

@@ -32,16 +32,16 @@ BASE = {"anchor": "cql", "calql": "cql", "wsrl": "calql", "porl": "cql", "sac": 
 # The top-level definitions a file owns, which may differ from its base file's; every other definition it shares
 # with its base is byte-identical, and so is every definition two files share that neither owns.
 OWN = {
-    "anchor": {"ALGO", "Args", "TASK_PRESETS", "FLAG_DOMAINS", "preset", "actor_loss", "main"},
+    "anchor": {"ALGO", "Args", "TASK_PRESETS", "preset", "actor_loss", "main"},
     "calql": {"ALGO", "Args", "preset", "cql_gap", "ReplayBuffer", "main"},
-    "wsrl": {"ALGO", "Args", "STARTS_FROM", "preset", "FLAG_DOMAINS", "check_flags", "main"},
-    "porl": {"ALGO", "Args", "preset", "FLAG_DOMAINS", "check_flags", "main"},
+    "wsrl": {"ALGO", "Args", "STARTS_FROM", "preset", "check_flags", "main"},
+    "porl": {"ALGO", "Args", "preset", "check_flags", "main"},
     # no offline phase, no CQL term or multiplier, no offline data in the buffer
-    "sac": {"ALGO", "Args", "PRESETS", "TASK_PRESETS", "preset", "FLAG_DOMAINS", "Agent", "make_agent", "backup_actions",
+    "sac": {"ALGO", "Args", "PRESETS", "TASK_PRESETS", "preset", "Agent", "make_agent", "backup_actions",
             "critic_objective", "actor_objective", "update_step", "high_utd_update_step", "ReplayBuffer", "agent_state",
             "load_agent_state", "restore_or_start", "main"},
     # the IQL losses; its optional KL term (thesis §5.4) is anchor.py's on IQL's Gaussian actor
-    "iql": {"ALGO", "Args", "PRESETS", "STARTS_FROM", "preset", "FLAG_DOMAINS", "actor_loss", "update_step",
+    "iql": {"ALGO", "Args", "PRESETS", "STARTS_FROM", "preset", "actor_loss", "update_step",
             "gaussian_kl", "kl_weight_schedule", "main"},
 }
 

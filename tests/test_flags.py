@@ -6,6 +6,7 @@ import importlib
 import math
 import subprocess
 import sys
+import typing
 
 import pytest
 import torch
@@ -14,13 +15,15 @@ import cql
 import data
 from conftest import ALGO_FILES, HANG_S, ROOT, tiny_args
 
-# a value outside each domain of FLAG_DOMAINS
+# a value outside each domain (DOMAIN_TESTS keys, written on the flags' types)
 BAD = {"int >= 2": 1, "int >= 1": 0, "int >= 0": -1, "> 0": 0.0, ">= 0": -1.0, "in [0, 1]": 1.5, "in (0, 1]": 0.0,
        "in (0, 1)": 1.0, "in [0, 1)": 1.0, "finite": math.nan}
 
 
 def numeric_fields(module):
-    return {f.name: f.type for f in dataclasses.fields(module.Args) if "int" in str(f.type) or "float" in str(f.type)}
+    """Every int or float flag (tuples and Optionals of them too), from the types with their domains stripped."""
+    hints = {name: str(hint) for name, hint in typing.get_type_hints(module.Args).items()}
+    return {name: hint for name, hint in hints.items() if "int" in hint or "float" in hint}
 
 
 def bad_value(module, name, allowed):
@@ -42,8 +45,8 @@ def no_dataset(monkeypatch):
 @pytest.mark.parametrize("algo", ALGO_FILES)
 def test_every_numeric_flag_is_refused_outside_its_domain(algo, tmp_path, capsys, no_dataset):
     module = importlib.import_module(algo)
-    assert set(module.FLAG_DOMAINS) == set(numeric_fields(module)), "every numeric flag needs a FLAG_DOMAINS entry"
-    for name, domain in module.FLAG_DOMAINS.items():
+    assert set(module.flag_domains()) == set(numeric_fields(module)), "every numeric flag needs a domain on its type"
+    for name, domain in module.flag_domains().items():
         value, allowed = bad_value(module, name, domain), module.DOMAIN_TESTS[domain][1]
         args = dataclasses.replace(tiny_args(module, tmp_path, name), **{name: value})
         with pytest.raises(SystemExit) as refused:
@@ -59,7 +62,7 @@ def test_every_numeric_flag_is_refused_outside_its_domain(algo, tmp_path, capsys
 def test_an_infinite_rate_or_weight_is_refused(algo, tmp_path, capsys, no_dataset):
     """inf passes "> 0" and ">= 0" as comparisons; a learning rate or loss weight of inf trains to a non-finite loss."""
     module = importlib.import_module(algo)
-    for name, domain in module.FLAG_DOMAINS.items():
+    for name, domain in module.flag_domains().items():
         if domain in ("> 0", ">= 0") and "tuple" not in str(numeric_fields(module)[name]):
             with pytest.raises(SystemExit) as refused:
                 module.main(dataclasses.replace(tiny_args(module, tmp_path, name), **{name: math.inf}))
