@@ -143,7 +143,7 @@ class Job:
 
 
 class GridError(SystemExit):
-    pass
+    """A grid that cannot run, said in one line (exit status 2 from the command line)."""
 
 
 def as_flags(table: dict, where: str) -> list[str]:
@@ -447,7 +447,7 @@ def main(a: SweepArgs) -> int:
         print(f"{len(jobs)} jobs, {sum(j.finished for j in jobs)} finished")
         return 0
     if submitit is None:
-        raise SystemExit("algos/sweep.py needs submitit: pip install -r requirements.txt")
+        raise GridError("algos/sweep.py needs submitit: pip install -r requirements.txt")
     folder = jobs[0].run_dir.parents[2] / ".submitit"
     folder.mkdir(parents=True, exist_ok=True)
     lock = folder / "sweep.pid"
@@ -455,7 +455,7 @@ def main(a: SweepArgs) -> int:
         pid = int(lock.read_text() or 0)
         try:
             os.kill(pid, 0)
-            raise SystemExit(f"another sweep (pid {pid}) is running on {folder.parent}; wait for it or stop it")
+            raise GridError(f"another sweep (pid {pid}) is running on {folder.parent}; wait for it or stop it")
         except ProcessLookupError:
             pass
     lock.write_text(str(os.getpid()))
@@ -469,4 +469,8 @@ def main(a: SweepArgs) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(SweepArgs, description=__doc__)))
+    try:
+        sys.exit(main(tyro.cli(SweepArgs, description=__doc__)))
+    except GridError as refused:  # a bad grid: one line and exit status 2, as the algorithm files' refusals
+        print(f"error: {refused}", file=sys.stderr)
+        sys.exit(2)

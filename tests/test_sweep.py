@@ -215,7 +215,8 @@ def test_dry_run_refuses_what_the_run_would_refuse(tmp_path, edit, message):
     grid = write_grid(tmp_path)
     grid.write_text(grid.read_text().replace(*edit, 1))
     out = launch(grid, "--dry-run")
-    assert out.returncode == 1 and message in out.stderr and not (tmp_path / "runs").exists(), out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and message in lines[0] and not (tmp_path / "runs").exists(), lines
 
 
 def test_a_failed_run_shows_its_own_error_and_a_locked_run_is_not_resumed(pointmaze_data, tmp_path):
