@@ -40,7 +40,7 @@ LATE_START = 350_000 / THESIS_ONLINE_STEPS  # start of the asymptotic window and
 # speed options that compute the same function (--compile, and older runs' --factor-first-layer: other float rounding).
 NOT_A_SETTING = {"seed", "run_dir", "resume", "load_offline", "threads", "device", "track", "wandb_project", "env",
                  "dataset", "compile", "compile_mode", "diagnostics", "snapshot_every", "snapshot_until", "log_every",
-                 "checkpoint_every", "eval_envs", "save_offline_every", "factor_first_layer"}
+                 "checkpoint_every", "eval_envs", "save_offline_every", "factor_first_layer", "overwrite"}
 METRICS = ("offline", "cf_early", "cf_all", "asymptotic", "final", "final_350", "end", "hours")
 WINDOWS = ("scaled", "thesis")
 
