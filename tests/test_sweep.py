@@ -115,6 +115,29 @@ def test_the_thesis_grid_expands_to_the_papers_comparison():
     assert sum(j.kind == "offline" for j in jobs) == 9 * 5 * 3 and sum(j.kind == "online" for j in jobs) == 7 * 9 * 5
 
 
+def sweep_until_a_checkpoint(grid, run_dir, stdout):
+    """A sweep of one run, in a session of its own, once that run has written a checkpoint: (the sweep, the run's pid)."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
+                            stdout=stdout, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    deadline = time.time() + HANG_S
+    while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    return proc, int((run_dir.parent / f"{run_dir.name}.pid").read_text())
+
+
+def assert_the_run_stops(run_pid, sweep, how):
+    """The run ends once its sweep is gone; else the whole session is killed and the test fails."""
+    for _ in range(HANG_S * 10):
+        try:
+            os.kill(run_pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.killpg(sweep.pid, signal.SIGKILL)
+    pytest.fail(f"the run outlived its {how} sweep")
+
+
 def test_run_directories_are_deterministic_and_follow_the_settings(tmp_path):
     grid = write_grid(tmp_path)
     first, again = sweep.load_grid(grid), sweep.load_grid(grid)
@@ -135,10 +158,16 @@ def test_run_directories_are_deterministic_and_follow_the_settings(tmp_path):
     (("seeds = [0]", "seeds = [0"), "not valid TOML"),
     (("seeds = [0]", "seeds = []"), "`seeds` must be a non-empty list"),
     (("[online]", "[onlin]"), "unknown key(s) ['onlin']"),
+    (("seeds = [0]", 'seeds = ["zero"]'), "`seeds` must be whole numbers >= 0"),
+    (("[algo.sac]", "[algo.anchor.variants]\n[algo.sac]"), "[algo.anchor.variants] holds no variant, so anchor would not run"),
+    # what the run itself would refuse, by the file's own checks
+    (("[algo.anchor]\n", "[algo.anchor]\nactor-lr = 0\n"), "anchor/default: algos/anchor.py refuses these flags: --actor-lr 0.0: must be a finite number > 0"),
+    (("[algo.anchor]\n", "[algo.anchor.variants.big]\nt-kl = -5\n[algo.anchor]\n"), "anchor/big: algos/anchor.py refuses these flags: --t-kl -5: must be"),
+    (("warmup-steps = 40\n[algo.anchor]", "warmup-steps = 400\n[algo.anchor]"), "--warmup-steps 400 exceeds --online-steps 120"),
 ])
 def test_a_bad_grid_is_refused_with_what_is_wrong(tmp_path, edit, message):
     grid = write_grid(tmp_path)
-    grid.write_text(grid.read_text().replace(*edit))
+    grid.write_text(grid.read_text().replace(*edit, 1))
     with pytest.raises(SystemExit) as err:
         sweep.load_grid(grid)
     assert message in str(err.value)
@@ -177,25 +206,10 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     # a longer SAC run; the sweep is stopped (SIGTERM to it alone) once the run has saved a checkpoint
     grid = write_grid(tmp_path / "sac", algos=("sac",), online_steps=4000, checkpoint_every=100)
     run_dir = sweep.load_grid(grid)[0].run_dir
-    proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    pid_file = run_dir.parent / f"{run_dir.name}.pid"
-    deadline = time.time() + HANG_S
-    while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    time.sleep(1.0)
-    run_pid = int(pid_file.read_text())
+    proc, run_pid = sweep_until_a_checkpoint(grid, run_dir, stdout=subprocess.PIPE)
     proc.send_signal(signal.SIGTERM)
     assert "interrupted: the same command continues" in proc.communicate(timeout=HANG_S)[0]
-    for _ in range(HANG_S * 10):  # the run stops with the sweep instead of going on unwatched
-        try:
-            os.kill(run_pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.1)
-    else:
-        os.killpg(proc.pid, signal.SIGKILL)
-        pytest.fail("the run outlived its stopped sweep")
+    assert_the_run_stops(run_pid, proc, "stopped")  # with the sweep, instead of going on unwatched
     assert (run_dir / "config.json").exists() and not (run_dir / "final.pt").exists()
     assert "interrupted: resumes" in launch(grid, "--dry-run").stdout
     out = launch(grid, timeout=HANG_S)
@@ -204,19 +218,13 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     assert f"--resume {run_dir}" in log and "resumed from" in log and (run_dir / "final.pt").exists()
 
 
-@pytest.mark.parametrize("edit,message", [
-    (("seeds = [0]", 'seeds = ["zero"]'), "`seeds` must be whole numbers >= 0"),
-    (("[algo.sac]", "[algo.anchor.variants]\n[algo.sac]"), "[algo.anchor.variants] holds no variant, so anchor would not run"),
-    (("[algo.anchor]\n", "[algo.anchor]\nactor-lr = 0\n"), "anchor/default: algos/anchor.py refuses these flags: --actor-lr 0.0: must be a finite number > 0"),
-    (("[algo.anchor]\n", "[algo.anchor.variants.big]\nt-kl = -5\n[algo.anchor]\n"), "anchor/big: algos/anchor.py refuses these flags: --t-kl -5: must be"),
-    (("warmup-steps = 40\n[algo.anchor]", "warmup-steps = 400\n[algo.anchor]"), "--warmup-steps 400 exceeds --online-steps 120"),
-])
-def test_dry_run_refuses_what_the_run_would_refuse(tmp_path, edit, message):
+def test_dry_run_refuses_a_bad_grid_in_one_line_with_exit_status_2(tmp_path):
     grid = write_grid(tmp_path)
-    grid.write_text(grid.read_text().replace(*edit, 1))
+    grid.write_text(grid.read_text().replace("[algo.anchor]\n", "[algo.anchor]\nactor-lr = 0\n", 1))
     out = launch(grid, "--dry-run")
     lines = out.stderr.strip().splitlines()
-    assert out.returncode == 2 and len(lines) == 1 and message in lines[0] and not (tmp_path / "runs").exists(), lines
+    assert out.returncode == 2 and len(lines) == 1 and "--actor-lr 0.0: must be" in lines[0], out.stderr
+    assert not (tmp_path / "runs").exists()
 
 
 def test_a_failed_run_shows_its_own_error_and_a_locked_run_is_not_resumed(pointmaze_data, tmp_path):
@@ -246,24 +254,10 @@ def test_a_sweep_killed_with_sigkill_leaves_no_run_behind(pointmaze_data, tmp_pa
     """kill -9 of the sweep: its run notices, checkpoints at its next safe point and exits; the relaunch resumes it."""
     grid = write_grid(tmp_path, algos=("sac",), online_steps=6000, checkpoint_every=100)
     run_dir = sweep.load_grid(grid)[0].run_dir
-    proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    pid_file = run_dir.parent / f"{run_dir.name}.pid"
-    deadline = time.time() + HANG_S
-    while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    run_pid = int(pid_file.read_text())
+    proc, run_pid = sweep_until_a_checkpoint(grid, run_dir, stdout=subprocess.DEVNULL)
     proc.kill()
     proc.wait()
-    for _ in range(HANG_S * 10):
-        try:
-            os.kill(run_pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.1)
-    else:
-        os.killpg(proc.pid, signal.SIGKILL)
-        pytest.fail("the run outlived its killed sweep")
+    assert_the_run_stops(run_pid, proc, "killed")
     log = (run_dir.parent / f"{run_dir.name}.log").read_text()
     assert "SIGTERM: stopped at online step" in log and not (run_dir / "final.pt").exists(), log[-2000:]
     out = launch(grid, timeout=HANG_S)
