@@ -635,6 +635,12 @@ def check_domains(args: Args) -> None:
         if not all(test(v) for v in values):
             shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
             refuse(f"--{name.replace('_', '-')} {shown}: must be {allowed}")
+    maze = data.get_task(args.env).maze  # a maze cell's domain: the free cells of the task's maze
+    if maze and (args.maze_start or args.maze_goal):
+        try:
+            data.with_start_and_goal(maze, args.maze_start, args.maze_goal)
+        except ValueError as e:
+            refuse(f"--maze-start / --maze-goal: {e}")
 
 
 def check_flags(args: Args) -> None:

@@ -59,6 +59,15 @@ def test_every_numeric_flag_is_refused_outside_its_domain(algo, tmp_path, capsys
 
 
 @pytest.mark.parametrize("algo", ALGO_FILES)
+def test_a_maze_cell_that_is_a_wall_is_refused_before_the_data_loads(algo, tmp_path, capsys, no_dataset):
+    module = importlib.import_module(algo)
+    with pytest.raises(SystemExit) as refused:
+        module.main(tiny_args(module, tmp_path, maze_goal=(0, 0)))
+    err = capsys.readouterr().err.strip()
+    assert refused.value.code == 2 and err.startswith("error: --maze-start / --maze-goal: cell (0, 0) is a wall"), err
+
+
+@pytest.mark.parametrize("algo", ALGO_FILES)
 def test_an_infinite_rate_or_weight_is_refused(algo, tmp_path, capsys, no_dataset):
     """inf passes "> 0" and ">= 0" as comparisons; a learning rate or loss weight of inf trains to a non-finite loss."""
     module = importlib.import_module(algo)
