@@ -925,8 +925,9 @@ class StopSignal:
     state is not saved) it writes checkpoint.pt and exits with status 128 + the signal's number, and --resume
     continues exactly where it stopped."""
 
-    def __init__(self):
+    def __init__(self, *opened):
         self.received: int | None = None
+        self.opened = opened  # closed before the exit: the last scalars written, the evaluation workers ended
         self.previous = {}
         if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
             for signum in (signal.SIGTERM, signal.SIGUSR1):
@@ -941,6 +942,8 @@ class StopSignal:
         save("checkpoint.pt")
         print(f"[{ALGO}] {signal.Signals(self.received).name}: stopped at {phase} step {step} with checkpoint.pt "
               f"saved; continue with --resume {run_dir}", flush=True)
+        for opened in self.opened:
+            opened.close()
         self.close()
         raise SystemExit(128 + self.received)
 
@@ -1307,7 +1310,7 @@ def main(args: Args) -> Path:
         return run_dir
     logger = Logger(args, run_dir, state["eval_rows"])
     guard = FiniteGuard(run_dir, state["phase"], state["step"])
-    stop = StopSignal()  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
+    stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
 
     def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
         save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
