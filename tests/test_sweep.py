@@ -230,11 +230,11 @@ def test_dry_run_refuses_a_bad_grid_in_one_line_with_exit_status_2(tmp_path):
 def test_a_failed_run_shows_its_own_error_and_a_locked_run_is_not_resumed(pointmaze_data, tmp_path):
     import fcntl
 
-    grid = write_grid(tmp_path, algos=("sac",))
-    grid.write_text(grid.read_text().replace("[algo.sac]\n", f"[algo.sac]\nmaze-goal = [0, 0]\n"))
+    grid = write_grid(tmp_path, algos=("cql",))  # a dataset file that is not there: refused by the run, not the grid
+    grid.write_text(grid.read_text().replace("[algo.cql]\n", f"[algo.cql]\ndataset = \"{tmp_path / 'nope.hdf5'}\"\n"))
     out = launch(grid, timeout=HANG_S)
-    assert out.returncode == 1 and "FAILED sac/default" in out.stdout, out.stdout
-    assert "| error: --maze-start / --maze-goal: cell (0, 0) is a wall" in out.stdout, out.stdout
+    assert out.returncode == 1 and "FAILED offline cql pointmaze-umaze s0" in out.stdout, out.stdout
+    assert f"| error: D4RL-format file '{tmp_path / 'nope.hdf5'}' for task 'pointmaze-umaze' does not exist" in out.stdout, out.stdout
 
     grid = write_grid(tmp_path / "locked", algos=("sac",))
     run_dir = sweep.load_grid(grid)[0].run_dir
