@@ -10,6 +10,10 @@ schedule: each is interpolated onto 50 points), for the columns that have runs o
 of the offline jobs that the runs loaded (their --load-offline directories). --profile PATH also draws
 the performance profile (rliable; Agarwal et al., NeurIPS 2021): per column, the share of its runs whose
 success at the end of the run exceeds tau, over every task's runs, with a 95 % stratified-bootstrap band.
+--name LABEL NAME gives a column a method's name, --group TITLE COLUMN... draws a row of panels per group
+of columns (each panel with its own legend), --reference COLUMN repeats one column, dashed, in every row:
+  python plots/curves.py RUNS -o c.png --name "anchor beta0=1.0" ANCHOR --name "anchor beta0=0.0" no-KL \
+      --group "ANCHOR and its ablation" ANCHOR no-KL --group baselines cql wsrl --reference ANCHOR
 """
 
 from __future__ import annotations
@@ -45,14 +49,15 @@ def on_common_steps(members: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.nd
     return np.array(common), np.stack([v[np.isin(s, common)] for s, v in members])
 
 
-def online_curves(runs: list[metrics.Run]) -> dict:
-    """(task, label) -> (steps, [seeds, points], the length of the online phase)."""
-    labels = metrics.label_runs(runs)
+def online_curves(runs: list[metrics.Run], names: dict[str, str] | None = None, factor: str | None = None) -> dict:
+    """(task, column) -> (steps, [seeds, points], the length of the online phase), in the columns' order."""
+    labels, order, _ = metrics.column_labels(runs, names, factor)
     groups, length = defaultdict(list), {}
     for r in runs:
         groups[(r.task, labels[r.dir])].append((r.steps, r.success))
         length[(r.task, labels[r.dir])] = r.online_steps
-    return {key: (*on_common_steps(members), length[key]) for key, members in groups.items()}
+    keys = sorted(groups, key=lambda key: (key[0], order.index(key[1])))
+    return {key: (*on_common_steps(groups[key]), length[key]) for key in keys}
 
 
 def offline_curves(runs: list[metrics.Run]) -> dict:
@@ -67,46 +72,79 @@ def offline_curves(runs: list[metrics.Run]) -> dict:
     return {key: on_common_steps(members) for key, members in groups.items()}
 
 
-def plot(runs: list[metrics.Run], path: Path, offline: bool = False) -> dict[str, list[str]]:
-    """Draw the figure; returns each panel's title and line labels (the tests read them)."""
+def check_groups(groups: list[list[str]], columns: list[str], reference: str | None) -> None:
+    """Every --group member and the --reference must be a column: say which is not, and what the columns are."""
+    for name in [m for _, *members in groups for m in members] + ([reference] if reference else []):
+        if name not in columns:
+            raise SystemExit(f"{name!r} is not a column (give it with --name LABEL NAME, or use its label); the "
+                             f"columns: {', '.join(columns)}")
+    for title, *members in groups:
+        if not members:
+            raise SystemExit(f"--group {title!r} names no column: --group TITLE COLUMN [COLUMN ...]")
+
+
+def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict[str, str] | None = None,
+         groups: list[list[str]] | None = None, reference: str | None = None,
+         factor: str | None = None) -> dict[str, list[str]]:
+    """Draw the figure; returns each panel's title and line labels (the tests read them).
+
+    Without groups one row of panels (a panel per task, and the aggregate) holds every column, the legend
+    beside the figure. With groups ([title, column, ...] each) a row per group holds its columns, the
+    reference column dashed in each row that lacks it, each panel with its own legend under it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    online = online_curves(runs)
+    online = online_curves(runs, names, factor)
     tasks = sorted({t for t, _ in online})
-    labels = sorted({lab for _, lab in online})
+    labels = list(dict.fromkeys(lab for _, lab in online))  # the columns' order
+    check_groups(groups or [], labels, reference)
     colors = {lab: plt.cm.tab10(k % 10) for k, lab in enumerate(labels)}
     panels = tasks + (["all tasks (mean)"] if len(tasks) > 1 else [])
-    rows = 2 if offline else 1
-    fig, axes = plt.subplots(rows, len(panels), figsize=(4.2 * len(panels) + 1.5, 3.4 * rows), squeeze=False)
+    rows = [(title, members) for title, *members in groups] if groups else [(None, labels)]
+    side_by_side = len(panels) == 1 and not offline  # one task: the groups' panels in one row, not one column
+    shape = (1, len(rows)) if side_by_side else (len(rows) + offline, len(panels))
+    fig, axes = plt.subplots(*shape, squeeze=False, figsize=(4.2 * shape[1] + 1.5 * (not groups),
+                                                             (3.4 + 0.9 * bool(groups)) * shape[0]))
+
+    def axis(row: int, col: int):
+        return axes[0][row] if side_by_side else axes[row][col]
+
     titles = {}
     grid = np.linspace(0, 1, 50)
-    for col, panel in enumerate(panels):
-        ax = axes[0][col]
-        for lab in labels:
-            if panel in tasks:
-                if (panel, lab) not in online:
-                    continue
-                x, curves, _ = online[(panel, lab)]
-            else:  # the aggregate: each task's curves on a common fraction-of-phase grid, then averaged
-                per_task = [np.stack([np.interp(grid, s / n, c, right=np.nan) for c in cs])
-                            for (t, lb), (s, cs, n) in online.items() if lb == lab and len(s) > 1]
-                if len(per_task) < len(tasks):  # a column without every task has no aggregate
-                    continue
-                seeds = min(len(c) for c in per_task)
-                x, curves = grid, np.mean([c[:seeds] for c in per_task], axis=0)
-            mean, low, high = mean_and_ci(curves)
-            ax.plot(x, mean, color=colors[lab], label=f"{lab} ({seeds_text(len(curves))})")
-            ax.fill_between(x, low, high, color=colors[lab], alpha=0.2, linewidth=0)
-        ax.set(title=panel, xlabel="online env step" if panel in tasks else "fraction of the online phase",
-               ylabel="success rate", ylim=(-0.05, 1.05))
-        titles[panel] = [line.get_label() for line in ax.lines]
+    for row, (group, members) in enumerate(rows):
+        drawn = members + ([reference] if reference and reference not in members else [])
+        for col, panel in enumerate(panels):
+            ax = axis(row, col)
+            for lab in drawn:
+                if panel in tasks:
+                    if (panel, lab) not in online:
+                        continue
+                    x, curves, _ = online[(panel, lab)]
+                else:  # the aggregate: each task's curves on a common fraction-of-phase grid, then averaged
+                    per_task = [np.stack([np.interp(grid, s / n, c, right=np.nan) for c in cs])
+                                for (t, lb), (s, cs, n) in online.items() if lb == lab and len(s) > 1]
+                    if len(per_task) < len(tasks):  # a column without every task has no aggregate
+                        continue
+                    seeds = min(len(c) for c in per_task)
+                    x, curves = grid, np.mean([c[:seeds] for c in per_task], axis=0)
+                mean, low, high = mean_and_ci(curves)
+                is_reference = lab not in members
+                color = "black" if is_reference else colors[lab]
+                ax.plot(x, mean, color=color, linestyle="--" if is_reference else "-",
+                        label=f"{lab} ({seeds_text(len(curves))})" + (" (reference)" if is_reference else ""))
+                ax.fill_between(x, low, high, color=color, alpha=0.1 if is_reference else 0.2, linewidth=0)
+            title = panel if group is None else f"{group}: {panel}"
+            ax.set(title=title, xlabel="online env step" if panel in tasks else "fraction of the online phase",
+                   ylabel="success rate", ylim=(-0.05, 1.05))
+            if group is not None and ax.lines:
+                ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=8, frameon=False)
+            titles[title] = [line.get_label() for line in ax.lines]
     if offline:
         off = offline_curves(runs)
         for col, panel in enumerate(panels):
-            ax = axes[1][col]
+            ax = axes[-1][col]
             for k, ((task, lab), (x, curves)) in enumerate(sorted(off.items())):
                 if task == panel:
                     mean, low, high = mean_and_ci(curves)
@@ -117,25 +155,27 @@ def plot(runs: list[metrics.Run], path: Path, offline: bool = False) -> dict[str
             ax.set(title=f"{panel}: offline phase", xlabel="offline gradient step", ylabel="success rate",
                    ylim=(-0.05, 1.05))
             titles[f"{panel}: offline phase"] = [line.get_label() for line in ax.lines]
-    handles, names = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
+    if not groups:
+        handles, names_shown = axes[0][0].get_legend_handles_labels()
+        fig.legend(handles, names_shown, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return titles
 
 
-def plot_profile(runs: list[metrics.Run], path: Path) -> list[str]:
+def plot_profile(runs: list[metrics.Run], path: Path, names: dict[str, str] | None = None,
+                 factor: str | None = None) -> list[str]:
     """The performance profile of success at the end of each run; returns the columns drawn (the tests read them)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = metrics.label_runs(runs)
+    labels, columns, _ = metrics.column_labels(runs, names, factor)
     tasks = sorted({r.task for r in runs})
     scores = {}
-    for column in sorted(set(labels.values())):
+    for column in columns:
         per_task = {t: [metrics.run_metrics(r)["end"] for r in runs if labels[r.dir] == column and r.task == t]
                     for t in tasks}
         matrix = metrics.as_matrix(per_task, tasks)
@@ -166,12 +206,23 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     p.add_argument("-o", "--out", type=Path, required=True, help="image file to write (.png, .pdf, .svg)")
     p.add_argument("--offline", action="store_true", help="add the offline-phase curves of the loaded offline jobs")
     p.add_argument("--profile", type=Path, default=None, help="also write the performance profile to this image file")
+    p.add_argument("--name", nargs=2, action="append", metavar=("LABEL", "NAME"),
+                   help="call the column labelled LABEL (as printed without --name) NAME (repeat for each column)")
+    p.add_argument("--group", nargs="+", action="append", metavar="TITLE COLUMN",
+                   help="a row of panels titled TITLE with these columns (names or labels); repeat for each row")
+    p.add_argument("--reference", default=None, metavar="COLUMN",
+                   help="with --group: draw this column dashed in every row that does not hold it")
+    p.add_argument("--factor", default=None, metavar="SETTING",
+                   help="split each column by this setting (e.g. num_critics): columns become 'NAME num_critics=10'")
     a = p.parse_args(argv)
+    if a.reference and not a.group:
+        p.error("--reference needs --group (without groups every column is in the one row already)")
     runs = metrics.runs_from_arguments(a.runs)
-    titles = plot(runs, a.out, offline=a.offline)
+    names = metrics.parse_names(a.name)
+    titles = plot(runs, a.out, offline=a.offline, names=names, groups=a.group, reference=a.reference, factor=a.factor)
     print(f"wrote {a.out}: panels {', '.join(titles)}")
     if a.profile:
-        titles["profile"] = plot_profile(runs, a.profile)
+        titles["profile"] = plot_profile(runs, a.profile, names, a.factor)
         print(f"wrote {a.profile}: columns {', '.join(titles['profile'])}")
     return titles
 

@@ -168,24 +168,91 @@ def settings(run: Run) -> dict:
     return out
 
 
-def label_runs(runs: list[Run]) -> dict[Path, str]:
+def label_runs(runs: list[Run], ignore: frozenset[str] = frozenset()) -> dict[Path, str]:
     """Column label per run: the algorithm, plus the settings that differ between its runs of one task.
 
     Per-task presets (e.g. kitchen's and pen's learning rates) differ between tasks and do not split a
     column; two runs of one task with different flags always do. A setting missing from some runs'
-    config.json (they predate the flag, so ran at its default) is not compared."""
+    config.json (they predate the flag, so ran at its default) is not compared, nor the settings in ignore."""
     labels = {}
     for algo in sorted({r.algo for r in runs}):
         mine = [r for r in runs if r.algo == algo]
         varying = set()
         for task in {r.task for r in mine}:
             configs = [settings(r) for r in mine if r.task == task]
-            keys = set.intersection(*(set(c) for c in configs))  # a flag newer than some runs is not compared
+            keys = set.intersection(*(set(c) for c in configs)) - ignore  # a flag newer than some runs is not compared
             varying |= {k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in configs}) > 1}
         for r in mine:
             s = settings(r)
             labels[r.dir] = algo + "".join(f" {k}={s.get(k)}" for k in sorted(varying))
     return labels
+
+
+def parse_names(pairs: list[list[str]] | None) -> dict[str, str]:
+    """--name LABEL NAME pairs -> {label: name}, in the order given (a name given twice would merge two columns)."""
+    names = {}
+    for label, name in pairs or []:
+        if name in names.values() and names.get(label) != name:
+            raise SystemExit(f"--name: {name!r} is given to two columns; give each column its own name")
+        names[label] = name
+    return names
+
+
+def factor_keys(factor: str | None) -> frozenset[str]:
+    """The settings a --factor names: the flag, and the same flag of the offline job the run loaded."""
+    return frozenset({factor, f"offline.{factor}"}) if factor else frozenset()
+
+
+def factor_level(run: Run, factor: str):
+    """The run's value of the --factor setting (its offline job's when the run has none), or None."""
+    s = settings(run)
+    return s.get(factor, s.get(f"offline.{factor}"))
+
+
+def level_text(factor: str, level) -> str:
+    return f"{factor}={json.dumps(level) if isinstance(level, (list, dict)) else level}"
+
+
+def column_labels(runs: list[Run], names: dict[str, str] | None = None,
+                  factor: str | None = None) -> tuple[dict[Path, str], list[str], dict[Path, str]]:
+    """The plots' columns: (column per run, the columns in order, base column per run).
+
+    The base column is label_runs' label without the --factor settings, renamed by names (label -> name, a
+    label not named keeps its own); with a factor the column appends its level ("ANCHOR num_critics=10").
+    Order: the named columns in the order of names, then the others sorted; a factor's levels ascending.
+    A name whose label matches no run is refused, listing the labels there are."""
+    names = names or {}
+    labels = label_runs(runs, factor_keys(factor))
+    unknown = [label for label in names if label not in labels.values()]
+    if unknown:
+        raise SystemExit(f"--name {unknown[0]!r}: no column has that label; the labels: "
+                         f"{', '.join(sorted(set(labels.values())))}")
+    base = {d: names.get(label, label) for d, label in labels.items()}
+    levels = {r.dir: factor_level(r, factor) for r in runs} if factor else {}
+    if factor and all(v is None for v in levels.values()):
+        raise SystemExit(f"--factor {factor}: no run has that setting in its config.json")
+    column = {d: base[d] + (f" {level_text(factor, levels[d])}" if factor else "") for d in base}
+    rank = {name: k for k, name in enumerate(names.values())}
+    keys = {}  # column -> its place
+    for d, c in column.items():
+        level = levels.get(d)
+        numeric = isinstance(level, (int, float))
+        keys[c] = (rank.get(base[d], len(rank)), base[d], not numeric, level if numeric else json.dumps(level))
+    return column, sorted(keys, key=keys.get), base
+
+
+def difference_ci(a: list[float], b: list[float], reps: int = 10_000, seed: int = 0) -> dict:
+    """mean(b) - mean(a) of two independent sets of seeds, with a 95 % percentile-bootstrap interval (each set
+    resampled on its own); NaN where either set has no finite value."""
+    a = np.array([x for x in a if not math.isnan(x)], dtype=float)
+    b = np.array([x for x in b if not math.isnan(x)], dtype=float)
+    if not len(a) or not len(b):
+        return {"change": math.nan, "ci": (math.nan, math.nan), "n": (len(a), len(b))}
+    rng = np.random.default_rng(seed)
+    boot = (b[rng.integers(0, len(b), size=(reps, len(b)))].mean(1)
+            - a[rng.integers(0, len(a), size=(reps, len(a)))].mean(1))
+    return {"change": float(b.mean() - a.mean()), "ci": (float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))),
+            "n": (len(a), len(b))}
 
 
 def bootstrap_ci(values: np.ndarray, stat=np.mean, reps: int = 10_000, seed: int = 0) -> tuple[float, float]:

@@ -19,6 +19,12 @@ The CSV holds every cell with its bootstrap interval (the aggregate rows also fo
 --reference column (default: the column named "anchor", if there is one), a last table gives the probability
 that it improves on each other column (rliable's, with a 95 % bootstrap interval) in success at the end of
 the run and in F.5's catastrophic failure (lower is better: the probability that it fails less).
+--name LABEL NAME renames a column (the method's name for its settings string) and puts the named columns
+first, in the order given. --factor SETTING (e.g. num_critics) splits every column by that setting, its
+offline job's included, and adds a table of each column's change from the setting's first level to each
+other one (F.5, success at the end, hours) with a 95 % bootstrap interval, the seeds of each level resampled
+apart:
+  python plots/tables.py 2critics/*/s*/ 10critics/*/s*/ --factor num_critics --name "anchor beta0=1.0" ANCHOR
 """
 
 from __future__ import annotations
@@ -60,11 +66,12 @@ def windows_note(runs: list[metrics.Run], windows: str) -> str:
             f"{metrics.EARLY_WINDOW * lengths[0]:,.0f} of {lengths[0]:,}).")
 
 
-def build(runs: list[metrics.Run], windows: str = "scaled") -> dict:
-    """Every cell: (table key, task, column) -> seed summary; plus the columns, tasks and unfinished runs."""
+def build(runs: list[metrics.Run], windows: str = "scaled", names: dict[str, str] | None = None,
+          factor: str | None = None) -> dict:
+    """Every cell: (table key, task, column) -> seed summary; plus the columns, tasks and unfinished runs.
+    names renames columns (label -> name, metrics.column_labels); factor splits each column by that setting."""
     runs = list({r.dir.resolve(): r for r in runs}.values())  # a directory named twice (overlapping globs) once
-    labels = metrics.label_runs(runs)
-    columns = sorted(set(labels.values()))
+    labels, columns, base = metrics.column_labels(runs, names, factor)
     tasks = sorted({r.task for r in runs})
     values = defaultdict(list)  # (metric, task, column) -> per-seed values
     seeds = defaultdict(set)
@@ -91,7 +98,53 @@ def build(runs: list[metrics.Run], windows: str = "scaled") -> dict:
                   for key, metric, _, _ in tables_for(windows) for col in columns}
     return {"cells": cells, "aggregates": aggregates, "columns": columns, "tasks": tasks, "common_tasks": common,
             "unfinished": unfinished, "tables": tables_for(windows), "note": windows_note(runs, windows),
-            "values": values}
+            "values": values, "factor": factor, "base": {labels[r.dir]: base[r.dir] for r in runs},
+            "levels": {labels[r.dir]: metrics.factor_level(r, factor) for r in runs} if factor else {}}
+
+
+# the metrics a --factor table shows the change of: (metric, title)
+FACTOR_METRICS = [("cf_early", "F.5 catastrophic failure (0-100K)"), ("end", "success at the end of the run"),
+                  ("hours", "C.2 online training hours")]
+
+
+def factor_changes(table: dict) -> list[dict]:
+    """Per base column and task, the change of each FACTOR_METRICS metric from the factor's first level to each
+    other level (metrics.difference_ci over the seeds); only base columns run at two levels or more."""
+    out = []
+    bases = list(dict.fromkeys(table["base"][c] for c in table["columns"]))
+    for b in bases:
+        columns = [c for c in table["columns"] if table["base"][c] == b]  # in level order
+        for task in table["tasks"]:
+            present = [c for c in columns if ("end", task, c) in table["values"]]  # the levels run on this task
+            for c in present[1:]:
+                out.append({"column": b, "task": task, "levels": (table["levels"][present[0]], table["levels"][c]),
+                            "changes": {m: {"from": metrics.seed_summary(table["values"][(m, task, present[0])])["mean"],
+                                            "to": metrics.seed_summary(table["values"][(m, task, c)])["mean"],
+                                            **metrics.difference_ci(table["values"][(m, task, present[0])],
+                                                                    table["values"][(m, task, c)])}
+                                        for m, _ in FACTOR_METRICS}})
+    return out
+
+
+def factor_markdown(table: dict) -> list[str]:
+    """Markdown rows of factor_changes, or a line saying why there are none."""
+    factor, changes = table["factor"], factor_changes(table)
+    if not changes:
+        return [f"**Change with {factor}**: no column has runs at two levels of {factor}.", ""]
+    out = [f"**Change with {factor}** (mean over seeds at each level, then the change with its 95 % bootstrap "
+           "interval, the seeds of each level resampled apart; n = seeds at each level)", "",
+           f"| column | task | {factor} | " + " | ".join(t for _, t in FACTOR_METRICS) + " |",
+           "|---" * (len(FACTOR_METRICS) + 3) + "|"]
+    for row in changes:
+        cells = []
+        for m, _ in FACTOR_METRICS:
+            c = row["changes"][m]
+            cells.append("–" if math.isnan(c["change"]) else
+                         f"{c['from']:.2f} → {c['to']:.2f}: {c['change']:+.2f} [{c['ci'][0]:+.2f}, {c['ci'][1]:+.2f}] "
+                         f"(n={c['n'][0]}, {c['n'][1]})")
+        low, high = row["levels"]
+        out.append(f"| {row['column']} | {row['task']} | {low} → {high} | " + " | ".join(cells) + " |")
+    return out + [""]
 
 
 # (metric, what the probability is of, the sign that makes "better" larger)
@@ -172,6 +225,8 @@ def markdown(table: dict) -> str:
                     f"left out: {', '.join(left_out)}", ""]
     if table.get("reference"):
         out += improvement(table, table["reference"])
+    if table.get("factor"):
+        out += factor_markdown(table)
     for c, runs in sorted(table["unfinished"].items()):
         out.append(f"† {c}: unfinished, counted only in the windows they reached: " + "; ".join(runs))
     return "\n".join(out).rstrip() + "\n"
@@ -189,6 +244,12 @@ def write_csv(table: dict, path: Path) -> None:
             for name, point, interval in (("mean", "mean", "mean_ci"), ("IQM", "iqm", "iqm_ci")):
                 label = aggregate_label(table).rstrip(" ‡")
                 w.writerow([key, f"{label} ({name})", col, "", r(a[point]), "", *map(r, a[interval]), ""])
+        for row in factor_changes(table) if table.get("factor") else []:
+            low, high = row["levels"]
+            for m, c in row["changes"].items():
+                w.writerow([f"change {m} {table['factor']} {low}->{high}", row["task"], row["column"],
+                            f"{c['n'][0]}/{c['n'][1]}", "" if math.isnan(c["change"]) else r(c["change"]), "",
+                            *("" if math.isnan(x) else r(x) for x in c["ci"]), ""])
 
 
 def main(argv: list[str] | None = None) -> str:
@@ -199,9 +260,15 @@ def main(argv: list[str] | None = None) -> str:
                    help="scaled: the thesis's windows scaled to the runs' online phase; thesis: its absolute steps")
     p.add_argument("--reference", default=None,
                    help="the column whose probability of improvement over each other column is tabled (default: anchor)")
+    p.add_argument("--name", nargs=2, action="append", metavar=("LABEL", "NAME"),
+                   help="call the column labelled LABEL (as printed without --name) NAME; named columns come first, "
+                        "in the order given (repeat for each column)")
+    p.add_argument("--factor", default=None, metavar="SETTING",
+                   help="split each column by this setting (e.g. num_critics) and add a table of each column's change "
+                        "between its levels; LABEL in --name is then the label without it")
     a = p.parse_args(argv)
     runs = metrics.runs_from_arguments(a.runs)
-    table = build(runs, a.windows)
+    table = build(runs, a.windows, metrics.parse_names(a.name), a.factor)
     if a.reference is not None and a.reference not in table["columns"]:
         raise SystemExit(f"--reference {a.reference!r} is not a column; the columns: {', '.join(table['columns'])}")
     table["reference"] = a.reference or ("anchor" if "anchor" in table["columns"] else None)

@@ -215,6 +215,54 @@ def test_rliable_estimators_on_known_scores(tmp_path):
         tables.main([str(tmp_path / "a0"), "--reference", "ancho"])
 
 
+def two_ensembles(tmp_path):
+    """anchor at num_critics 2 (3 seeds, F.5 0.5 each) and 10 (2 seeds, F.5 0.2 and 0.4); cql at 2 only."""
+    runs = []
+    for seed in range(3):
+        runs.append(write_run(tmp_path / f"anchor2-{seed}", "anchor", seed=seed, num_critics=2, t_kl=1600))
+        runs.append(write_run(tmp_path / f"cql2-{seed}", "cql", seed=seed, num_critics=2))
+    for seed, low in enumerate([0.6, 0.4]):
+        runs.append(write_run(tmp_path / f"anchor10-{seed}", "anchor", seed=seed, num_critics=10, t_kl=1600,
+                              success=[0.8, low, 0.7, 0.8, 0.8, 0.9, 0.9, 0.9, 1.0]))
+    return [str(r) for r in runs]
+
+
+def test_named_columns_come_first_and_a_factor_table_gives_each_columns_change(tmp_path):
+    runs = two_ensembles(tmp_path)
+    text = tables.main(runs + ["--factor", "num_critics", "--name", "cql", "CQL", "--name", "anchor", "ANCHOR", "-o",
+                               str(tmp_path / "out")])
+    header = next(line for line in text.splitlines() if line.startswith("| task"))
+    assert header == "| task | CQL num_critics=2 | ANCHOR num_critics=2 | ANCHOR num_critics=10 |"  # as named, 2 < 10
+    change = text.split("**Change with num_critics**")[1]
+    row = next(line for line in change.splitlines() if line.startswith("| ANCHOR"))
+    # F.5: 0.5 at 2 critics, (0.2 + 0.4) / 2 at 10; the bootstrap means of {0.2, 0.4} lie in [0.2, 0.4]
+    assert row.startswith("| ANCHOR | pen-binary | 2 → 10 | 0.50 → 0.30: -0.20 [-0.30, -0.10] (n=3, 2) | "
+                          "0.70 → 1.00: +0.30 [+0.30, +0.30] (n=3, 2) |")
+    assert "| CQL |" not in change  # one level only: no change to give
+    assert "change cf_early num_critics 2->10,pen-binary,ANCHOR,3/2,-0.2," in (tmp_path / "out" / "tables.csv").read_text()
+    without = tables.main(runs)  # without the factor the setting splits the columns as any other
+    assert "| task | anchor num_critics=10 | anchor num_critics=2 | cql |" in without and "Change with" not in without
+    for argv, message in ((["--name", "anchr", "A"], "'anchr': no column has that label; the labels: anchor, cql"),
+                          (["--name", "anchor", "A", "--name", "cql", "A"], "'A' is given to two columns"),
+                          (["--factor", "num_critic"], "--factor num_critic: no run has that setting")):
+        with pytest.raises(SystemExit, match=message):
+            tables.main(runs + ["--factor", "num_critics"] * (argv[0] != "--factor") + argv)
+
+
+def test_curves_in_groups_with_the_reference_in_every_row(tmp_path):
+    runs = two_ensembles(tmp_path)
+    named = ["--factor", "num_critics", "--name", "anchor", "ANCHOR", "--name", "cql", "CQL"]
+    panels = curves.main(runs + ["-o", str(tmp_path / "g.png"), *named, "--group", "ANCHOR", "ANCHOR num_critics=2",
+                                 "ANCHOR num_critics=10", "--group", "baselines", "CQL num_critics=2",
+                                 "--reference", "ANCHOR num_critics=10"])
+    assert panels == {"ANCHOR: pen-binary": ["ANCHOR num_critics=2 (3 seeds)", "ANCHOR num_critics=10 (2 seeds)"],
+                      "baselines: pen-binary": ["CQL num_critics=2 (3 seeds)",
+                                                "ANCHOR num_critics=10 (2 seeds) (reference)"]}
+    assert (tmp_path / "g.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="'CQL' is not a column .*the columns: ANCHOR num_critics=2, ANCHOR"):
+        curves.main(runs + ["-o", str(tmp_path / "h.png"), *named, "--group", "baselines", "CQL"])
+
+
 def test_scalars_export_every_logged_point(tmp_path):
     import scalars
     from torch.utils.tensorboard import SummaryWriter
