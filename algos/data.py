@@ -15,6 +15,7 @@ D4RL-format `.hdf5` file, or comma-separated AWAC-format `.npy` files (adroit bi
 
 from __future__ import annotations
 
+import atexit
 import os
 import socket
 import sys
@@ -327,7 +328,17 @@ def default_eval_envs(episodes: int, threads: int) -> int:
 
 
 def _eval_gym_env(task_name: str, layout: str, start_cell, goal_cell):
-    """An evaluation TaskEnv as a gymnasium.Env, built inside a vector-env worker."""
+    """An evaluation TaskEnv as a gymnasium.Env, built inside a vector-env worker.
+
+    The worker ignores SIGTERM, SIGUSR1 and SIGINT: a signal to the whole process group (scancel, a terminal's
+    Ctrl-C, kill -- -PGID) is the run's to act on (a checkpoint at its next safe point), and the run closes its
+    workers (VectorEvalEnv.close, at the latest at exit); a worker whose run is gone ends at its closed pipe."""
+    import multiprocessing
+    import signal
+
+    if multiprocessing.parent_process() is not None:  # a worker: AsyncVectorEnv also builds one env in the run itself
+        for signum in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+            signal.signal(signum, signal.SIG_IGN)
     gym = _gym()
 
     class EvalEnv(gym.Env):
@@ -367,6 +378,9 @@ class VectorEvalEnv:
         # spawn, not fork: the parent holds torch (and perhaps CUDA) state that a forked worker must not inherit
         self.envs = gym.vector.AsyncVectorEnv([factory] * num_envs, context="spawn", shared_memory=False,
                                               autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        # a run that ends by an exception closes its workers at exit, before multiprocessing's own exit handler
+        # (registered earlier, so run later) would try to terminate them: they ignore SIGTERM
+        atexit.register(self.close)
 
     def run_episodes(self, policy, seeds: list[int]) -> list[tuple[float, float]]:
         """(success, raw return) of one episode per seed; policy maps one observation [o] to one action [A]."""
@@ -411,6 +425,7 @@ class VectorEvalEnv:
         return results
 
     def close(self):
+        atexit.unregister(self.close)
         self.envs.close()
 
 

@@ -153,6 +153,35 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
     assert_same_tensors(*[torch.load(run / "final.pt", weights_only=False)["agent"] for run in (full, stopped)])
 
 
+def test_a_signal_to_the_process_group_reaches_the_run_not_its_evaluation_workers(pointmaze_data, tmp_path):
+    """scancel and a terminal's kill signal the whole process group: the --eval-envs workers ignore SIGTERM and
+    SIGUSR1 (their run closes them), so the run checkpoints as when it alone is signalled, and resumes."""
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
+    run = tmp_path / "run"
+    proc = subprocess.Popen(_cli("cql", run, "--eval-envs", "2", "--eval-every", "200"), env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    for line in proc.stdout:
+        if line.startswith("[online ") and "eval success" in line:  # the workers have played an evaluation
+            os.killpg(proc.pid, signal.SIGTERM)
+            break
+    out = proc.stdout.read()
+    assert proc.wait(timeout=HANG_S) == 128 + signal.SIGTERM, out[-2000:]
+    assert "SIGTERM: stopped at online step" in out and "Traceback" not in out, out[-2000:]
+    resumed = run_cli(ALGOS / "cql.py", "--resume", run, env=env)
+    assert resumed.returncode == 0 and (run / "final.pt").exists(), resumed.stderr[-2000:]
+    # the run itself keeps its signals (AsyncVectorEnv builds one env in it too), and a run that fails with its
+    # workers open still exits: they ignore SIGTERM, so multiprocessing's exit handler alone would wait on them
+    failing = ("import signal, sys; sys.path.insert(0, sys.argv[1]); import data\n"
+               "if __name__ == '__main__':\n"
+               "    envs = data.make_eval_env('pointmaze-umaze', 'minari', 2)\n"
+               "    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
+               "    assert signal.getsignal(signal.SIGTERM) == signal.getsignal(signal.SIGUSR1) == signal.SIG_DFL\n"
+               "    raise RuntimeError('a run that fails')\n")
+    (tmp_path / "failing.py").write_text(failing)
+    failed = run_cli(tmp_path / "failing.py", ALGOS, env=env)
+    assert failed.returncode == 1 and failed.stderr.strip().endswith("RuntimeError: a run that fails"), failed.stderr
+
+
 def test_a_full_disk_is_one_line_and_leaves_nothing_partial(pointmaze_data, tmp_path, monkeypatch, capsys):
     """Every file a run writes goes through a temporary file; here each such write stops half-way with ENOSPC, as on
     a disk that fills."""
