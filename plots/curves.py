@@ -103,13 +103,16 @@ def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict
     colors = {lab: plt.cm.tab10(k % 10) for k, lab in enumerate(labels)}
     panels = tasks + (["all tasks (mean)"] if len(tasks) > 1 else [])
     rows = [(title, members) for title, *members in groups] if groups else [(None, labels)]
-    side_by_side = len(panels) == 1 and not offline  # one task: the groups' panels in one row, not one column
-    shape = (1, len(rows)) if side_by_side else (len(rows) + offline, len(panels))
+    side_by_side = len(panels) == 1 and not offline  # one task: the groups' panels side by side, 4 to a row
+    wide = min(4, len(rows))
+    shape = (-(-len(rows) // wide), wide) if side_by_side else (len(rows) + offline, len(panels))
     fig, axes = plt.subplots(*shape, squeeze=False, figsize=(4.2 * shape[1] + 1.5 * (not groups),
                                                              (3.4 + 0.9 * bool(groups)) * shape[0]))
+    for ax in axes.flat[len(rows):] if side_by_side else ():
+        ax.set_visible(False)  # the last row's places no group fills
 
     def axis(row: int, col: int):
-        return axes[0][row] if side_by_side else axes[row][col]
+        return axes[row // wide][row % wide] if side_by_side else axes[row][col]
 
     titles = {}
     grid = np.linspace(0, 1, 50)
