@@ -280,7 +280,7 @@ def main() -> None:
     p.add_argument("--modes", default="eager",
                    help="comma-separated: eager and torch.compile modes (default, reduce-overhead, max-autotune)")
     p.add_argument("--compile", action="store_true", help="shorthand for --modes eager,default")
-    p.add_argument("--only", default=None, help="comma-separated configs: kitchen, antmaze, corl, pointmaze, pen")
+    p.add_argument("--only", default=None, help="comma-separated configs: kitchen, antmaze, corl, pointmaze, pen, pen10")
     p.add_argument("--project", action="store_true", help="project each domain's full online phase instead")
     p.add_argument("--eval-envs", type=int, default=1, help="with --project or --eval: evaluation workers")
     p.add_argument("--eval", default=None, metavar="TASK", help="time one evaluation on TASK instead")
@@ -319,6 +319,9 @@ def main() -> None:
         # the pen-binary comparison bed (algos/grids/pen_binary_cpu.toml): 2 critics 2x128, actor 2x256, batch 256, 4+4+4
         "pen": (dataclasses.replace(module.preset("pen-binary"), num_critics=2, critic_hidden=(128, 128),
                                     actor_hidden=(256, 256), batch_size=256, cql_n_actions=4), 45, 24),
+        # the same bed with the thesis's 10 critics (algos/grids/pen_binary_thesis_clock_10critics.toml)
+        "pen10": (dataclasses.replace(module.preset("pen-binary"), num_critics=10, critic_hidden=(128, 128),
+                                      actor_hidden=(256, 256), batch_size=256, cql_n_actions=4), 45, 24),
     }
     only = a.only.split(",") if a.only else list(configs)
     if set(only) - set(configs):
