@@ -72,15 +72,24 @@ def offline_curves(runs: list[metrics.Run]) -> dict:
     return {key: on_common_steps(members) for key, members in groups.items()}
 
 
-def check_groups(groups: list[list[str]], columns: list[str], reference: str | None) -> None:
-    """Every --group member and the --reference must be a column: say which is not, and what the columns are."""
-    for name in [m for _, *members in groups for m in members] + ([reference] if reference else []):
-        if name not in columns:
-            raise SystemExit(f"{name!r} is not a column (give it with --name LABEL NAME, or use its label); the "
-                             f"columns: {', '.join(columns)}")
+def group_rows(groups: list[list[str]], columns: list[str], base: dict[str, str],
+               reference: str | None) -> list[tuple[str, list[str]]]:
+    """--group TITLE [COLUMN ...] -> (title, columns) per row. A member may be a column or, with --factor, a base
+    column (every level of it: "CQL" holds "CQL num_critics=2" and "CQL num_critics=10"); a group without members
+    holds the column its title names. A name that is neither, and a --reference that is no column, are refused."""
+    rows = []
     for title, *members in groups:
-        if not members:
-            raise SystemExit(f"--group {title!r} names no column: --group TITLE COLUMN [COLUMN ...]")
+        chosen = []
+        for name in members or [title]:
+            matches = [name] if name in columns else [c for c in columns if base[c] == name]
+            if not matches:
+                raise SystemExit(f"{name!r} is not a column (give it with --name LABEL NAME, or use its label); the "
+                                 f"columns: {', '.join(columns)}")
+            chosen += [c for c in matches if c not in chosen]
+        rows.append((title, chosen))
+    if reference and reference not in columns:
+        raise SystemExit(f"--reference {reference!r} is not a column; the columns: {', '.join(columns)}")
+    return rows
 
 
 def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict[str, str] | None = None,
@@ -99,10 +108,10 @@ def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict
     online = online_curves(runs, names, factor)
     tasks = sorted({t for t, _ in online})
     labels = list(dict.fromkeys(lab for _, lab in online))  # the columns' order
-    check_groups(groups or [], labels, reference)
+    column, _, base = metrics.column_labels(runs, names, factor)
+    rows = group_rows(groups, labels, {column[d]: base[d] for d in column}, reference) if groups else [(None, labels)]
     colors = {lab: plt.cm.tab10(k % 10) for k, lab in enumerate(labels)}
     panels = tasks + (["all tasks (mean)"] if len(tasks) > 1 else [])
-    rows = [(title, members) for title, *members in groups] if groups else [(None, labels)]
     side_by_side = len(panels) == 1 and not offline  # one task: the groups' panels side by side, 4 to a row
     wide = min(4, len(rows))
     shape = (-(-len(rows) // wide), wide) if side_by_side else (len(rows) + offline, len(panels))
@@ -212,7 +221,8 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     p.add_argument("--name", nargs=2, action="append", metavar=("LABEL", "NAME"),
                    help="call the column labelled LABEL (as printed without --name) NAME (repeat for each column)")
     p.add_argument("--group", nargs="+", action="append", metavar="TITLE COLUMN",
-                   help="a row of panels titled TITLE with these columns (names or labels); repeat for each row")
+                   help="a row of panels titled TITLE with these columns (names or labels; with --factor a name "
+                        "holds all its levels; none: the column TITLE); repeat for each row")
     p.add_argument("--reference", default=None, metavar="COLUMN",
                    help="with --group: draw this column dashed in every row that does not hold it")
     p.add_argument("--factor", default=None, metavar="SETTING",

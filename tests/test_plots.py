@@ -252,15 +252,19 @@ def test_named_columns_come_first_and_a_factor_table_gives_each_columns_change(t
 def test_curves_in_groups_with_the_reference_in_every_row(tmp_path):
     runs = two_ensembles(tmp_path)
     named = ["--factor", "num_critics", "--name", "anchor", "ANCHOR", "--name", "cql", "CQL"]
-    panels = curves.main(runs + ["-o", str(tmp_path / "g.png"), *named, "--group", "ANCHOR", "ANCHOR num_critics=2",
-                                 "ANCHOR num_critics=10", "--group", "baselines", "CQL num_critics=2",
-                                 "--reference", "ANCHOR num_critics=10"])
+    # "--group ANCHOR": the column its title names, every level; "CQL" in a group: its levels (one here)
+    panels = curves.main(runs + ["-o", str(tmp_path / "g.png"), *named, "--group", "ANCHOR", "--group", "baselines",
+                                 "CQL", "--reference", "ANCHOR num_critics=10"])
     assert panels == {"ANCHOR: pen-binary": ["ANCHOR num_critics=2 (3 seeds)", "ANCHOR num_critics=10 (2 seeds)"],
                       "baselines: pen-binary": ["CQL num_critics=2 (3 seeds)",
                                                 "ANCHOR num_critics=10 (2 seeds) (reference)"]}
     assert (tmp_path / "g.png").stat().st_size > 10_000
-    with pytest.raises(SystemExit, match="'CQL' is not a column .*the columns: ANCHOR num_critics=2, ANCHOR"):
-        curves.main(runs + ["-o", str(tmp_path / "h.png"), *named, "--group", "baselines", "CQL"])
+    one = curves.main(runs + ["-o", str(tmp_path / "one.png"), *named, "--group", "tens", "ANCHOR num_critics=10"])
+    assert one == {"tens: pen-binary": ["ANCHOR num_critics=10 (2 seeds)"]}  # a level by its column name
+    for argv, message in ((["--group", "baselines", "SAC"], "'SAC' is not a column .*the columns: ANCHOR num_critics=2, "),
+                          (["--group", "ANCHOR", "--reference", "ANCHOR"], "--reference 'ANCHOR' is not a column")):
+        with pytest.raises(SystemExit, match=message):
+            curves.main(runs + ["-o", str(tmp_path / "h.png"), *named, *argv])
 
 
 def test_scalars_export_every_logged_point(tmp_path):
