@@ -143,7 +143,8 @@ def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict
                     x, curves = grid, np.mean([c[:seeds] for c in per_task], axis=0)
                 mean, low, high = mean_and_ci(curves)
                 is_reference = lab not in members
-                color = "black" if is_reference else colors[lab]
+                # in a group the k-th member takes the k-th color, so a factor's levels look alike in every panel
+                color = "black" if is_reference else plt.cm.tab10(members.index(lab) % 10) if group else colors[lab]
                 ax.plot(x, mean, color=color, linestyle="--" if is_reference else "-",
                         label=f"{lab} ({seeds_text(len(curves))})" + (" (reference)" if is_reference else ""))
                 ax.fill_between(x, low, high, color=color, alpha=0.1 if is_reference else 0.2, linewidth=0)
