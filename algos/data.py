@@ -330,9 +330,10 @@ def default_eval_envs(episodes: int, threads: int) -> int:
 def _eval_gym_env(task_name: str, layout: str, start_cell, goal_cell):
     """An evaluation TaskEnv as a gymnasium.Env, built inside a vector-env worker.
 
-    The worker ignores SIGTERM, SIGUSR1 and SIGINT: a signal to the whole process group (scancel, a terminal's
-    Ctrl-C, kill -- -PGID) is the run's to act on (a checkpoint at its next safe point), and the run closes its
-    workers (VectorEvalEnv.close, at the latest at exit); a worker whose run is gone ends at its closed pipe."""
+    The worker ignores SIGTERM, SIGUSR1 and SIGINT: a signal to the whole process group (scancel, kill -- -PGID,
+    a terminal's Ctrl-C) is the run's to act on (SIGTERM / SIGUSR1: a checkpoint at its next safe point; SIGINT:
+    the run stops), and the run closes its workers (VectorEvalEnv.close, at the latest at exit); a worker whose
+    run is gone ends at its closed pipe."""
     import multiprocessing
     import signal
 
