@@ -16,6 +16,7 @@ D4RL-format `.hdf5` file, or comma-separated AWAC-format `.npy` files (adroit bi
 from __future__ import annotations
 
 import atexit
+import difflib
 import os
 import socket
 import sys
@@ -142,9 +143,16 @@ def _tasks() -> dict[str, Task]:
 TASKS = _tasks()
 
 
+def unknown_task(name: str) -> str:
+    """The refusal of a task name that is not one of the 12, with the closest names first."""
+    close = difflib.get_close_matches(name, TASKS, n=1, cutoff=0.6)
+    guess = f"did you mean {' or '.join(map(repr, close))}? " if close else ""
+    return f"unknown task {name!r}; {guess}valid tasks: {', '.join(TASKS)}"
+
+
 def get_task(name: str) -> Task:
     if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+        raise ValueError(unknown_task(name))
     return TASKS[name]
 
 
@@ -507,23 +515,26 @@ def _network_reachable(host: str = "huggingface.co", timeout: float = 3.0) -> bo
 
 def _missing_minari_message(task: Task, dataset_id: str, why: str) -> str:
     generated = dataset_id.startswith("generated/")
-    lines = [f"Minari dataset {dataset_id!r} for task {task.name!r} is not in the local cache ({minari_root()}): {why}."]
-    if generated:
-        lines.append(f"  build it here:                python algos/make_dataset.py {task.name}")
-    else:
-        lines.append(f"  download it on a networked machine: minari download {dataset_id}")
-        lines.append(f"  (then copy {minari_root() / dataset_id} into this machine's cache, or set MINARI_DATASETS_PATH)")
-    lines.append("  or give a local file:         --dataset PATH.hdf5 (D4RL format)"
-                 + (" or --dataset demos.npy,bc.npy (AWAC format)" if task.domain == "adroit" else ""))
+    ways = [f"build it: python algos/make_dataset.py {task.name}"] if generated else [
+        f"download it where there is a network (minari download {dataset_id}) and copy it to "
+        f"{minari_root() / dataset_id} (or set MINARI_DATASETS_PATH)"]
+    ways.append("give a local file: --dataset PATH.hdf5 (D4RL format)"
+                + (" or --dataset demos.npy,bc.npy (AWAC format)" if task.domain == "adroit" else ""))
     if not generated and task.domain in ("adroit", "pointmaze"):
-        lines.append(f"  or build one here:            python algos/make_dataset.py {task.name}")
-    return "\n".join(lines)
+        ways.append(f"build one here: python algos/make_dataset.py {task.name}")
+    return (f"Minari dataset {dataset_id!r} for task {task.name!r} is not in the local cache ({minari_root()}): "
+            f"{why}; " + "; or ".join(ways))
 
 
 def load_dataset(task_name: str, dataset: str | None = None) -> OfflineData:
     """The task's offline data from `dataset` (Minari id, .hdf5 path, or .npy paths; default per task)."""
     task = get_task(task_name)
     dataset = dataset or task.default_dataset
+    if Path(dataset).is_dir():
+        raise DatasetError(f"--dataset {dataset}: a folder; give a D4RL-format .hdf5 file, AWAC-format .npy files or a "
+                           f"Minari id (a dataset in a folder of Minari datasets: set MINARI_DATASETS_PATH to that folder)")
+    if Path(dataset).is_file() and not dataset.endswith((".npy", ".hdf5", ".h5")):
+        raise DatasetError(f"--dataset {dataset}: a file neither .hdf5 / .h5 (D4RL format) nor .npy (AWAC format)")
     if dataset.endswith(".npy") or ".npy," in dataset:
         if task.domain != "adroit":
             raise DatasetError(f"AWAC-format .npy files are for the adroit binary tasks, not {task.name!r}")
@@ -561,8 +572,11 @@ def _load_minari(task: Task, dataset_id: str) -> OfflineData:
     parts, rows = [], 0
     for ep in ds.iterate_episodes():
         obs = map_observation(task, "minari", ep.observations)  # [T + 1, obs_dim]
-        rewards = np.asarray(ep.rewards, dtype=np.float64)
-        refuse_non_finite(f"minari:{dataset_id}", "rewards", rewards, "of the dataset's steps", rows)
+        source = f"minari:{dataset_id}"
+        rewards = numbers(source, "rewards", ep.rewards).reshape(-1)
+        for key, arr in (("rewards", rewards), ("actions", numbers(source, "actions", ep.actions)),
+                         ("observations", numbers(source, "observations", obs[:-1]))):
+            refuse_non_finite(source, key, arr, "of the dataset's steps", rows)
         rows += len(rewards)
         if task.domain == "kitchen":
             raw = rewards
@@ -596,24 +610,38 @@ def _load_d4rl_hdf5(task: Task, path: str) -> OfflineData:
         f = h5py.File(path, "r")
     except OSError as e:
         raise DatasetError(f"{path!r} is not a readable hdf5 file: {e}") from e
-    with f:
-        for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
-            if key not in f:
-                raise DatasetError(f"{path}: missing key {key!r} (a D4RL-format file needs observations, actions, "
-                                   f"rewards, terminals, timeouts; it has {sorted(f.keys())})")
-        obs, actions = f["observations"][:], f["actions"][:]
-        if len(obs) == 0:
-            raise DatasetError(f"{path}: 'observations' has no rows: the file holds no transitions")
-        rewards = f["rewards"][:].astype(np.float64).reshape(-1)
-        refuse_non_finite(f"hdf5:{path}", "rewards", rewards, "of the file")
-        terminals = f["terminals"][:].astype(bool).reshape(-1)
-        timeouts = f["timeouts"][:].astype(bool).reshape(-1)
-        next_obs = f["next_observations"][:] if "next_observations" in f else None
-        goal_achieved = f["infos/goal_achieved"][:].astype(bool) if "infos/goal_achieved" in f else None
+    source = f"hdf5:{path}"
+    try:
+        with f:
+            for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
+                if key not in f:
+                    raise DatasetError(f"{path}: missing key {key!r} (a D4RL-format file needs observations, actions, "
+                                       f"rewards, terminals, timeouts; it has {sorted(f.keys())})")
+            columns = {key: f[key][()] for key in ("observations", "actions", "rewards", "terminals", "timeouts",
+                                                    "next_observations", "infos/goal_achieved") if key in f}
+    except (OSError, RuntimeError, ValueError, TypeError, KeyError) as e:  # h5py's errors on a damaged file
+        raise DatasetError(f"{path}: the hdf5 file cannot be read ({type(e).__name__}: {str(e)[:120]}): damaged or "
+                           "cut short? copy it again") from None
+    columns = {key: numbers(source, key, arr) for key, arr in columns.items()}
+    obs, actions = columns["observations"], columns["actions"]
+    if obs.ndim == 0 or len(obs) == 0:
+        raise DatasetError(f"{path}: 'observations' has no rows: the file holds no transitions")
     n = len(obs)
-    for key, arr in (("actions", actions), ("rewards", rewards), ("terminals", terminals), ("timeouts", timeouts)):
-        if len(arr) != n:
-            raise DatasetError(f"{path}: key {key!r} has {len(arr)} rows but 'observations' has {n}")
+    for key, arr in columns.items():
+        if arr.ndim == 0 or len(arr) != n:
+            raise DatasetError(f"{path}: key {key!r} has {arr.shape[0] if arr.ndim else 'no'} rows but 'observations' "
+                               f"has {n}")
+    next_obs = columns.get("next_observations")
+    if next_obs is not None and next_obs.shape[1:] != obs.shape[1:]:
+        raise DatasetError(f"{path}: 'next_observations' has shape {next_obs.shape}, 'observations' {obs.shape}: "
+                           "each row needs the same width")
+    for key in ("observations", "actions", "rewards", "next_observations"):
+        if key in columns:
+            refuse_non_finite(source, key, columns[key], "of the file")
+    rewards = columns["rewards"].reshape(-1)
+    terminals = columns["terminals"].astype(bool).reshape(-1)
+    timeouts = columns["timeouts"].astype(bool).reshape(-1)
+    goal_achieved = columns["infos/goal_achieved"].astype(bool) if "infos/goal_achieved" in columns else None
     if next_obs is None:  # D4RL files without next_observations: the next row, within an episode
         keep = np.ones(n, dtype=bool)
         keep[-1] = False
@@ -665,23 +693,48 @@ def _load_awac(task: Task, paths: list[str]) -> OfflineData:
                 if key not in traj:
                     raise DatasetError(f"{path}: trajectory {k} is missing key {key!r}")
 
-            def states(seq):  # demo observations may be per-step dicts holding state_observation
-                return np.stack([s["state_observation"] if isinstance(s, dict) else s for s in seq])
+            def states(key):  # demo observations may be per-step dicts holding state_observation
+                try:
+                    seq = [s["state_observation"] if isinstance(s, dict) else s for s in traj[key]]
+                    return numbers(where, key, np.stack(seq) if len(seq) else np.zeros((0, 0)))
+                except (KeyError, TypeError, ValueError) as e:
+                    raise DatasetError(f"{where}: key {key!r} is not a list of same-width state vectors ({e})") from None
 
-            rewards = np.asarray(traj["rewards"], dtype=np.float64).reshape(-1)
+            where = f"{path}: trajectory {k}"
+            obs, next_obs = states("observations"), states("next_observations")
+            actions = numbers(where, "actions", traj["actions"])
+            rewards = numbers(where, "rewards", traj["rewards"]).reshape(-1)
+            lengths = {"observations": len(obs), "next_observations": len(next_obs), "actions": len(actions),
+                       "rewards": len(rewards)}
+            if len(set(lengths.values())) > 1 or obs.shape[1:] != next_obs.shape[1:]:
+                raise DatasetError(f"{where}: its keys disagree ({', '.join(f'{key} {n}' for key, n in lengths.items())} "
+                                   f"steps; widths {obs.shape[1:]} and {next_obs.shape[1:]}): every step needs one of each")
+            for key, arr in (("observations", obs), ("next_observations", next_obs), ("actions", actions),
+                             ("rewards", rewards)):
+                refuse_non_finite(where.split(": ")[0], key, arr, f"of trajectory {k}")
+            # within a trajectory each step starts where the last one ended; a shifted column breaks every link
+            broken = int(np.any(next_obs[:-1] != obs[1:], axis=-1).sum()) if len(obs) > 1 else 0
+            if broken > (len(obs) - 1) // 2:
+                raise DatasetError(f"{where}: next_observations[t] differs from observations[t + 1] at {broken} of its "
+                                   f"{len(obs) - 1} steps: a column shifted against the others?")
             success = rewards == 0.0  # AWAC binary rewards are -1 / 0
-            parts.append((states(traj["observations"]), np.asarray(traj["actions"]), success - 1.0,
-                          states(traj["next_observations"]), success, np.zeros_like(success)))
+            parts.append((obs, actions, success - 1.0, next_obs, success, np.zeros_like(success)))
     return _assemble(task, parts, "minari", "awac:" + ",".join(paths))
 
 
 def _assemble(task: Task, parts: list[tuple], layout: str, source: str) -> OfflineData:
     """Concatenate trajectories; adroit gets Cal-QL's processing; everything gets checked shapes."""
     if task.domain == "adroit":
-        parts = [_calql_adroit_processing(p) for p in _split_trajectories(parts)]
-        parts = [p for p in parts if p is not None]
+        trajectories = _split_trajectories(parts)
+        rows = sum(len(p[0]) for p in trajectories)
+        parts = [p for p in map(_calql_adroit_processing, trajectories) if p is not None]
         if not parts:
             raise DatasetError(f"{source}: no trajectory ever succeeds, so Cal-QL's processing leaves nothing")
+        kept = sum(len(p[0]) for p in parts)
+        if kept < 0.9 * rows:  # more than a small share dropped: said, so that a mislabelled file shows
+            print(f"[data] {source}: Cal-QL's processing kept {kept:,} of {rows:,} rows ({len(parts):,} of "
+                  f"{len(trajectories):,} trajectories: it drops those that never succeed and cuts each after its "
+                  "last success)", flush=True)
     obs, actions, raw, next_obs, terminals, ends = (np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(6))
     terminals = terminals.astype(bool)
     ends = ends.astype(bool) | terminals
@@ -733,9 +786,14 @@ def _check_fits(task: Task, data: OfflineData) -> None:
         if arr.ndim != 2 or arr.shape[1] != want:
             raise DatasetError(f"{data.source}: key {key!r} has shape {arr.shape}, but task {task.name!r} "
                                f"({task.env_id}, {data.layout} layout) needs (N, {want})")
-    for key, arr in (("observations", data.observations), ("next_observations", data.next_observations),
-                     ("actions", data.actions)):
-        refuse_non_finite(data.source, key, arr, "of the transitions as loaded")
+
+
+def numbers(source: str, key: str, arr) -> np.ndarray:
+    """A column as float64 (booleans and integers too), or a one-line refusal of one that holds text or objects."""
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "biuf":
+        raise DatasetError(f"{source}: key {key!r} holds {arr.dtype} values, not numbers")
+    return arr.astype(np.float64)
 
 
 def refuse_non_finite(source: str, key: str, arr: np.ndarray, rows: str, offset: int = 0) -> None:

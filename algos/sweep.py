@@ -56,6 +56,10 @@ sys.path.insert(0, str(ALGOS_DIR))
 PRETRAINED_BY = {"cql": "cql", "anchor": "cql", "porl": "cql", "calql": "calql", "wsrl": "calql", "iql": "iql",
                  "sac": None}
 GRID_KEYS = {"root", "tasks", "seeds", "algos", "flags", "offline", "online", "algo"}
+# Flags the sweep sets itself: what names and places each run (a grid's `tasks`, `seeds` and `root`) and how it runs
+SWEEP_SETS = {"env": "`tasks`", "seed": "`seeds`", "run-dir": "`root`", "resume": "the sweep (an interrupted run resumes)",
+              "load-offline": "the sweep (each run starts from its offline job)", "overwrite": "nothing (a sweep never "
+              "overwrites a run)", "threads": "the sweep's --threads"}
 
 
 @dataclass
@@ -152,6 +156,9 @@ def as_flags(table: dict, where: str) -> list[str]:
     for key, value in table.items():
         if isinstance(value, dict):
             raise GridError(f"{where}: {key!r} is a table; flags are key = value (a list for several values)")
+        if key.replace("_", "-") in SWEEP_SETS:
+            raise GridError(f"{where}: `{key}` cannot be a flag of a grid: it is set by {SWEEP_SETS[key.replace('_', '-')]}"
+                            ", which names each run's folder")
         if isinstance(value, bool):
             out.append(f"--{key}" if value else f"--no-{key}")
         elif isinstance(value, list):
@@ -228,7 +235,9 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
     for algo in list(grid["algos"]) + list(grid.get("algo", {})):
         if algo not in PRETRAINED_BY:
             raise GridError(f"grid {path}: unknown algorithm {algo!r}; valid: {', '.join(PRETRAINED_BY)}")
-    root_dir = Path(root or grid.get("root") or f"runs/sweeps/{path.stem}")
+    # absolute before anything: the runs start in the repository, the sweep looks from wherever it was launched. A grid's
+    # relative root is under the repository (the shipped grids' runs/sweeps/...), a --root under the current directory
+    root_dir = Path(root).absolute() if root else REPO / (grid.get("root") or f"runs/sweeps/{path.stem}")
     common = as_flags(grid.get("flags", {}), f"{path} [flags]")
     offline_flags = as_flags(grid.get("offline", {}), f"{path} [offline]")
     online_flags = as_flags(grid.get("online", {}), f"{path} [online]")
@@ -438,7 +447,18 @@ def run_slurm(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
     return 0
 
 
+def check_args(a: SweepArgs) -> None:
+    """The sweep's own numbers in their domains, said in one line (a --max-parallel 0 would wait forever)."""
+    for name, low in (("max_parallel", 1), ("threads", 0), ("gpus_per_run", 0), ("time_min", 1), ("mem_gb", 1),
+                      ("cpus_per_run", 1)):
+        if getattr(a, name) < low:
+            raise GridError(f"--{name.replace('_', '-')} {getattr(a, name)}: must be a whole number >= {low}")
+    if not (a.poll_s > 0 and a.poll_s < float("inf")):
+        raise GridError(f"--poll-s {a.poll_s}: must be a finite number of seconds > 0")
+
+
 def main(a: SweepArgs) -> int:
+    check_args(a)
     jobs = load_grid(a.grid, a.root)
     threads = threads_per_run(a)
     if a.dry_run:

@@ -22,12 +22,14 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
 import threading
 import time
 import typing
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, NoReturn, Optional
@@ -687,6 +689,8 @@ def check_domains(args: Args) -> None:
             shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
             refuse(f"--{name.replace('_', '-')} {shown}: must be {allowed}")
     maze = data.get_task(args.env).maze  # a maze cell's domain: the free cells of the task's maze
+    if not maze and (args.maze_start or args.maze_goal):
+        refuse(f"--maze-start / --maze-goal: task {args.env!r} has no maze (they apply to pointmaze and antmaze)")
     if maze and (args.maze_start or args.maze_goal):
         try:
             data.with_start_and_goal(maze, args.maze_start, args.maze_goal)
@@ -726,16 +730,16 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         elif a.startswith("--env="):
             env = a.split("=", 1)[1]
     if env not in data.TASKS:
-        refuse(f"unknown task {env!r}; valid tasks: {', '.join(data.TASKS)}")
-    args = tyro.cli(Args, default=preset(env), args=argv, description=__doc__)
+        refuse(data.unknown_task(env))
+    args = absolute_paths(tyro.cli(Args, default=preset(env), args=argv, description=__doc__))
     if args.resume:  # an interrupted run continues with the settings it started with
         if not (Path(args.resume) / "config.json").exists():
             refuse(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
-        try:
-            config = json.loads((Path(args.resume) / "config.json").read_text())
-        except json.JSONDecodeError as e:
-            refuse(f"--resume {args.resume}: its config.json is not valid JSON ({e})")
-        made_by = config.pop("algo", None)
+        config = run_config(Path(args.resume))
+        if config is None:
+            refuse(f"--resume {args.resume}: its config.json is not one a run of algos/ wrote (not JSON, or without "
+                   f"the keys every run writes: {', '.join(RUN_KEYS)})")
+        made_by = config.pop("algo")
         if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
             refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
                    f"with python algos/{made_by}.py --resume {args.resume}")
@@ -746,8 +750,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
             config[key] = tuple(config[key]) if config[key] is not None else None
         passed = passed_flags(argv)
-        resumed = Args(**{**config, "resume": args.resume, "device": args.device, "threads": args.threads,
-                          **{k: getattr(args, k) for k in RESUME_FLAGS & passed}})
+        # a flag not passed keeps the run's value (its --threads too: another thread count is not bitwise)
+        resumed = Args(**{**config, "resume": args.resume, **{k: getattr(args, k) for k in RESUME_FLAGS & passed}})
         changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
         if changed:
             refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so "
@@ -758,6 +762,18 @@ def resolve_args(argv: list[str] | None = None) -> Args:
     return args
 
 
+def absolute_paths(args: Args) -> Args:
+    """--dataset files and --load-offline as absolute paths, so that config.json names what a --resume from another
+    folder finds (a Minari id stays as it is)."""
+    paths = {}
+    dataset = getattr(args, "dataset", None)
+    if dataset and (dataset.endswith((".hdf5", ".h5", ".npy")) or ".npy," in dataset):
+        paths["dataset"] = ",".join(os.path.abspath(part) for part in dataset.split(","))
+    if getattr(args, "load_offline", None):
+        paths["load_offline"] = os.path.abspath(args.load_offline)
+    return dataclasses.replace(args, **paths)
+
+
 def torch_device(args: Args) -> torch.device:
     """--device (auto: cuda when there is one), with torch's CPU threads set from --threads."""
     # torch may count more threads than the cores this process can use
@@ -766,8 +782,12 @@ def torch_device(args: Args) -> torch.device:
         device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
     except RuntimeError:
         refuse(f"--device {args.device}: not a torch device (auto, cpu, cuda, cuda:N)")
+    if device.type not in ("cpu", "cuda"):
+        refuse(f"--device {args.device}: this project runs on cpu or cuda (auto, cpu, cuda, cuda:N)")
     if device.type == "cuda" and not torch.cuda.is_available():
         refuse(f"--device {args.device}: this machine has no CUDA device torch can use; pass --device cpu (or auto)")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        refuse(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s), numbered from 0")
     return device
 
 
@@ -824,9 +844,34 @@ def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
 
 
 LOCK_FILE = "run.lock"  # flock-ed by the process writing the run directory, for as long as it lives
-RUN_FILES = ("config.json", "evals.csv", "diagnostics.csv", "checkpoint.pt", "offline.pt", "final.pt", "offline_*.pt",
-             "*.tmp", "events.out.tfevents.*", "diagnostics")  # what a run writes (--overwrite removes these)
+# The names a run writes, and --overwrite removes: nothing else (write_atomic's temporary files included)
+RUN_FILE = re.compile(r"(config\.json|evals\.csv|diagnostics\.csv|(checkpoint|final|offline(_\d+)?)\.(pt|tmp)"
+                      r"|(config|evals|diagnostics)\.tmp|events\.out\.tfevents\.[\w.-]+)")
+SNAPSHOT_FILE = re.compile(r"step_\d+\.(pt|tmp)")  # in diagnostics/
+RUN_KEYS = ("algo", "env", "seed", "run_dir", "resume", "overwrite", "device", "threads")  # in every run's config.json
+ALGO_FILES = ("cql", "anchor", "calql", "wsrl", "porl", "iql", "sac")
 HELD_LOCKS: dict[Path, object] = {}  # run directory -> its open lock file, held by this process
+
+
+def run_config(run_dir: Path) -> dict | None:
+    """The run's config.json when it is one that a run of algos/ wrote (a JSON object with every key a run writes and
+    one of the seven files as its algo), else None: a folder that cannot be shown to be a run is not called one."""
+    try:
+        config = json.loads((run_dir / "config.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    ok = isinstance(config, dict) and all(k in config for k in RUN_KEYS) and config["algo"] in ALGO_FILES
+    return config if ok else None
+
+
+def not_run_files(run_dir: Path) -> list[str]:
+    """What the folder holds that no run writes (the user's own files), which --overwrite must not touch."""
+    def written_by_a_run(path: Path) -> bool:
+        if path.name == "diagnostics" and path.is_dir() and not path.is_symlink():
+            return all(p.is_file() and SNAPSHOT_FILE.fullmatch(p.name) for p in path.iterdir())
+        return path.is_file() and not path.is_symlink() and RUN_FILE.fullmatch(path.name) is not None
+
+    return sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE and not written_by_a_run(p))
 
 
 def check_run_dir(args: Args) -> Path:
@@ -845,18 +890,29 @@ def check_run_dir(args: Args) -> Path:
     if existing == run_dir:
         lock_run_dir(run_dir, hold=False)  # another process writing there is refused now, not after the data load
     held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if existing == run_dir else []
-    if held and not args.resume and not args.overwrite:
-        if "config.json" in held:
-            refuse(f"--run-dir {run_dir} holds a run already: continue it with --resume {run_dir}, or pass a fresh "
-                   "--run-dir (--overwrite replaces its files)")
-        refuse(f"--run-dir {run_dir} holds files that are not a run's ({', '.join(held[:3])}"
-               f"{' ...' if len(held) > 3 else ''}): pass a fresh --run-dir")
+    if held and not args.resume:
+        check_replaceable(run_dir, args.overwrite)
     if args.resume and "final.pt" in held:
         saved = json.loads((run_dir / "config.json").read_text()).get("online_steps")
         if saved != args.online_steps:
             refuse(f"--resume {run_dir} --online-steps {args.online_steps}: the run finished at {saved} (final.pt and "
                    "its last evaluation are written); start a longer one with a fresh --run-dir")
     return run_dir
+
+
+def check_replaceable(run_dir: Path, overwrite: bool) -> None:
+    """A --run-dir that holds files: refused unless they are all a run's and --overwrite says to replace them."""
+    others = not_run_files(run_dir)
+    shown = f"{', '.join(others[:3])}{' ...' if len(others) > 3 else ''}"
+    if run_config(run_dir) is None:
+        shown = shown or "its config.json is not one a run wrote"
+        refuse(f"--run-dir {run_dir} holds files that are not a run's ({shown}): pass a fresh --run-dir")
+    if others:
+        refuse(f"--run-dir {run_dir} holds a run and files that are not a run's ({shown}), which --overwrite would not "
+               "remove: move them, or pass a fresh --run-dir")
+    if not overwrite:
+        refuse(f"--run-dir {run_dir} holds a run already: continue it with --resume {run_dir}, or pass a fresh "
+               "--run-dir (--overwrite replaces its files)")
 
 
 def lock_run_dir(run_dir: Path, hold: bool = True) -> None:
@@ -892,9 +948,15 @@ def start_fresh(args: Args, run_dir: Path) -> None:
     held = sorted(p for p in run_dir.iterdir() if p.name != LOCK_FILE)
     if held and not args.overwrite:
         refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0].name}); pass a fresh --run-dir")
-    for pattern in RUN_FILES if args.overwrite else ():
-        for path in run_dir.glob(pattern):
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    if held:
+        check_replaceable(run_dir, overwrite=True)  # again, under the lock
+    for path in held:
+        if path.is_dir():
+            for snapshot in path.iterdir():
+                snapshot.unlink()
+            path.rmdir()
+        else:
+            path.unlink()
     write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
 
 
@@ -967,8 +1029,12 @@ def load_agent_state(agent: Agent, state: dict) -> None:
     if "temperature_param" not in state:
         refuse("a checkpoint written before the agent followed WSRL's (a critic head shared by the members, "
                "a softplus temperature): start it again with this version")
-    for k, m in agent.modules().items():
-        m.load_state_dict(state[k])
+    try:
+        for k, m in agent.modules().items():
+            m.load_state_dict(state[k])
+    except (KeyError, RuntimeError, ValueError) as e:  # a checkpoint that records no architecture (older versions)
+        refuse(f"the checkpoint's networks do not fit this run's ({str(e).strip().splitlines()[0][:160]}): give one "
+               "written with these sizes, or start again")
     with torch.no_grad():
         agent.temperature_param.copy_(state["temperature_param"])
         agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
@@ -981,11 +1047,30 @@ def read_checkpoint(path: Path | str, flag: str) -> dict:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # torch's own message speaks of zip archives and pickles
-        refuse(f"{flag} {path}: not a readable checkpoint ({type(e).__name__}): a partial copy, or another "
-               "kind of file")
-    if not isinstance(checkpoint, dict) or "agent" not in checkpoint:
+        try:  # a whole archive (every member's CRC right) that this torch cannot read is not a partial copy
+            with zipfile.ZipFile(path) as archive:
+                whole = archive.testzip() is None
+        except (zipfile.BadZipFile, OSError, EOFError):
+            whole = False
+        refuse(f"{flag} {path}: " + (f"a complete torch archive that this torch {torch.__version__} cannot read "
+               f"({type(e).__name__}): written by another torch version? load it there, or start again" if whole else
+               f"not a readable checkpoint ({type(e).__name__}): a partial copy, or another kind of file"))
+    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("agent"), dict):
         refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
+    bad = non_finite_tensors(checkpoint["agent"])
+    if bad:
+        refuse(f"{flag} {path}: {len(bad)} of the agent's tensors hold NaN or inf ({', '.join(bad[:3])}"
+               f"{' ...' if len(bad) > 3 else ''}): a diverged or damaged checkpoint; give an earlier one")
     return checkpoint
+
+
+def non_finite_tensors(tree, name: str = "") -> list[str]:
+    """The dotted names of the floating-point tensors in a nested state dict that hold a NaN or an inf."""
+    if isinstance(tree, dict):
+        return [bad for k, v in tree.items() for bad in non_finite_tensors(v, f"{name}.{k}" if name else str(k))]
+    if isinstance(tree, (list, tuple)):
+        return [bad for k, v in enumerate(tree) for bad in non_finite_tensors(v, f"{name}.{k}")]
+    return [name] if torch.is_tensor(tree) and tree.is_floating_point() and not torch.isfinite(tree).all() else []
 
 
 def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
@@ -1003,14 +1088,20 @@ def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
     return checkpoint
 
 
-def check_architecture(checkpoint: dict, path: str, expected: dict) -> None:
-    """A loaded offline checkpoint must share the architecture of the run (the task's dimensions included)."""
-    saved = checkpoint["architecture"]
-    mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items() if saved.get(k) != v]
+def check_architecture(checkpoint: dict, path: Path | str, expected: dict, flag: str = "--load-offline") -> None:
+    """A checkpoint must share the architecture of the run (the task's dimensions included), and a --resume one be
+    this file's; said in one line. (A checkpoint.pt of a version that recorded neither is checked as it loads.)"""
+    made_by, saved = checkpoint.get("algo"), checkpoint.get("architecture")
+    if flag == "--resume" and made_by not in (None, ALGO):
+        refuse(f"--resume: {path} is a checkpoint of {made_by}.py, not of {ALGO}.py (copied from another run?): "
+               f"continue that run with python algos/{made_by}.py, or start again")
+    mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items()
+                  if saved is not None and saved.get(k) != v]
     if mismatches:
-        refuse(f"--load-offline {path} does not fit this run:\n  " + "\n  ".join(mismatches)
-               + "\n(pass the matching --env / --num-critics / --critic-hidden / --actor-hidden / "
-               "--[no-]critic-layernorm / --[no-]actor-layernorm / --std-parameterization)")
+        refuse(f"{flag} {path} does not fit this run: " + "; ".join(mismatches) + (
+            " (pass the matching --env / --num-critics / --critic-hidden / --actor-hidden / --[no-]critic-layernorm / "
+            "--[no-]actor-layernorm / --std-parameterization)" if flag == "--load-offline"
+            else " (was config.json edited, or the checkpoint copied from another run?)"))
 
 
 class FiniteGuard:
@@ -1056,6 +1147,7 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     checkpoint_path = run_dir / "checkpoint.pt"
     if args.resume and checkpoint_path.exists():
         checkpoint = read_checkpoint(checkpoint_path, "--resume")
+        check_architecture(checkpoint, checkpoint_path, expected, "--resume")
         lengthen(args, run_dir, checkpoint["state"])
         load_agent_state(agent, checkpoint["agent"])
         online_buffer.load_state_dict(checkpoint["online_buffer"])
@@ -1086,14 +1178,14 @@ def save_run_file(path: Path, agent: Agent, state: dict, guard: "FiniteGuard", a
     (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. Nothing trained after a
     non-finite loss is saved."""
     guard.check(state["phase"], state["step"])
+    written_by = {"algo": ALGO, "architecture": expected, "torch_version": torch.__version__}
     if path.name == "checkpoint.pt":
         device = online_buffer.columns["obs"].device
         save_atomic({"agent": agent_state(agent), "online_buffer": online_buffer.state_dict(),
-                     "torch_rng": torch.get_rng_state(), "state": state,
+                     "torch_rng": torch.get_rng_state(), "state": state, **written_by,
                      "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
     else:
-        save_atomic({"agent": agent_state(agent), "algo": ALGO, "architecture": expected,
-                     "args": dataclasses.asdict(args)}, path)
+        save_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(args)}, path)
 
 
 def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
@@ -1199,7 +1291,7 @@ def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch
 class Logger:
     """TensorBoard (and W&B with --track), evals.csv and a progress line with throughput and ETA."""
 
-    def __init__(self, args: Args, run_dir: Path, eval_rows: list[dict]):
+    def __init__(self, args: Args, run_dir: Path, state: dict):
         from torch.utils.tensorboard import SummaryWriter
 
         self.wandb = None
@@ -1217,15 +1309,20 @@ class Logger:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                 f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
         self.evals_path = run_dir / "evals.csv"
-        self.eval_rows = eval_rows
+        self.eval_rows = state["eval_rows"]
         self._write_evals()
         self.last_success = float("nan")
-        self.clock = time.time()
+        self.clock = self.started = time.time()
+        self.trained_before = state.get("train_time", 0.0)  # by the processes before this one (--resume)
         self.env_step_cost: float | None = None  # seconds per env step (evaluations included), measured
         self.update_cost: float | None = None  # seconds per gradient step, measured
 
     def _write_evals(self) -> None:
-        write_csv(self.evals_path, ["phase", "step", "success_rate", "return", "wall_time"], self.eval_rows)
+        write_csv(self.evals_path, ["phase", "step", "success_rate", "return", "wall_time", "train_time"], self.eval_rows)
+
+    def train_time(self) -> float:
+        """Seconds this run has trained (evaluations included), summed over its processes: a stop is not counted."""
+        return self.trained_before + time.time() - self.started
 
     def scalars(self, values: dict, step: int) -> None:
         values = {k: float(v) for k, v in values.items()}
@@ -1234,7 +1331,7 @@ class Logger:
 
     def eval(self, phase: str, step: int, success: float, ret: float) -> None:
         self.eval_rows.append({"phase": phase, "step": step, "success_rate": success, "return": ret,
-                               "wall_time": round(time.time(), 3)})
+                               "wall_time": round(time.time(), 3), "train_time": round(self.train_time(), 3)})
         self._write_evals()
         prefix = "offline" if phase == "offline" else "eval"
         self.scalars({f"{prefix}/success_rate": success, f"{prefix}/return": ret}, step)
@@ -1304,11 +1401,12 @@ def main(args: Args) -> Path:
     state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
     if state is None:
         return run_dir
-    logger = Logger(args, run_dir, state["eval_rows"])
+    logger = Logger(args, run_dir, state)
     guard = FiniteGuard(run_dir, state["phase"], state["step"])
     stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
 
     def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
+        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
         save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
 
     # offline phase: CQL on the dataset
@@ -1387,4 +1485,8 @@ def main(args: Args) -> Path:
 
 
 if __name__ == "__main__":
-    main(resolve_args())
+    try:
+        main(resolve_args())
+    except NonFiniteLoss as diverged:  # not bad input, a run that diverged: one line, with where to go on from
+        print(f"error: {diverged}", file=sys.stderr)
+        raise SystemExit(1)

@@ -172,7 +172,7 @@ def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict
         handles, names_shown = axes[0][0].get_legend_handles_labels()
         fig.legend(handles, names_shown, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
     fig.tight_layout()
-    fig.savefig(path, dpi=100, bbox_inches="tight")
+    metrics.write_output(path, lambda tmp: fig.savefig(tmp, dpi=100, bbox_inches="tight"))
     plt.close(fig)
     return titles
 
@@ -208,7 +208,7 @@ def plot_profile(runs: list[metrics.Run], path: Path, names: dict[str, str] | No
            title=f"performance profile ({', '.join(tasks)})")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100, bbox_inches="tight")
+    metrics.write_output(path, lambda tmp: fig.savefig(tmp, dpi=100, bbox_inches="tight"))
     plt.close(fig)
     return list(scores)
 

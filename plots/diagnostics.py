@@ -102,10 +102,13 @@ def run_diagnostics(run_dir: Path, num_states: int = 1000, seed: int = 0) -> lis
             delta_final = preference_gaps(final_critic, obs, a_t, a_off).numpy()
         sqor, sqog = sqor_sqog(delta_t, delta_final)
         rows.append({"step": step, "sqor": sqor, "sqog": sqog, "delta_mean": float(delta_t.mean()), "states": len(idx)})
-    with open(run_dir / "sqor_sqog.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, ["step", "sqor", "sqog", "delta_mean", "states"])
-        writer.writeheader()
-        writer.writerows(rows)
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, ["step", "sqor", "sqog", "delta_mean", "states"])
+            writer.writeheader()
+            writer.writerows(rows)
+
+    metrics.write_output(run_dir / "sqor_sqog.csv", write)
     return rows
 
 
@@ -184,7 +187,7 @@ def plot(groups: dict, path: Path) -> dict[str, int]:
                 ax.set_title(textwrap.fill(title, 48), fontsize=9)
         axes[-1][col].set_xlabel("online env step")
     fig.tight_layout()
-    fig.savefig(path, dpi=72)  # up to 8 rows per variant: a small file still
+    metrics.write_output(path, lambda tmp: fig.savefig(tmp, dpi=72))  # up to 8 rows per variant: a small file still
     plt.close(fig)
     return marks
 

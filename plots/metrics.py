@@ -23,8 +23,11 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import math
+import os
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,7 +58,8 @@ class Run:
     config: dict
     steps: np.ndarray  # online evaluation steps
     success: np.ndarray  # success rate at each of them
-    wall: np.ndarray  # wall-clock time of each
+    wall: np.ndarray  # seconds trained at each: evals.csv's train_time (a stop between resumes not counted), or
+    # wall_time where the run's evals.csv predates train_time (then C.2 includes a resumed run's stops)
     offline_steps: np.ndarray = field(default_factory=lambda: np.zeros(0))
     offline_success: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
@@ -65,7 +69,7 @@ class Run:
 
     @property
     def task(self) -> str:
-        return self.config["env"]
+        return self.config["env"]  # read_run makes sure there is one
 
     @property
     def online_steps(self) -> int:
@@ -90,21 +94,33 @@ def read_run(run_dir: Path) -> Run:
         raise RunError("no config.json, so not a run directory of algos/")
     try:
         config = json.loads((run_dir / "config.json").read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise RunError(f"config.json is not valid JSON ({e})") from None
+    if not isinstance(config, dict) or not isinstance(config.get("env"), str):
+        raise RunError("config.json has no 'env', so it is not one a run of algos/ wrote")
     if not (run_dir / "evals.csv").is_file():
         raise RunError("no evals.csv (the run stopped before its first evaluation)")
     try:
-        with open(run_dir / "evals.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
+        text = (run_dir / "evals.csv").read_text()
+        rows = list(csv.DictReader(io.StringIO(text)))
     except (UnicodeDecodeError, csv.Error) as e:
         raise RunError(f"evals.csv is not a CSV file ({type(e).__name__}); expected columns "
-                       "phase,step,success_rate,return,wall_time") from None
+                       "phase,step,success_rate,return,wall_time[,train_time]") from None
+    if text and not text.endswith("\n"):  # the runs write whole files: a last line without its end was cut
+        raise RunError(f"evals.csv ends inside a line (line {text.count(chr(10)) + 1}): a copy cut short? copy it again")
     try:
-        online = [(int(r["step"]), float(r["success_rate"]), float(r["wall_time"])) for r in rows if r["phase"] == "online"]
+        timed = all(r.get("train_time") not in (None, "") for r in rows if r["phase"] == "online")
+        online = [(int(r["step"]), float(r["success_rate"]), float(r["train_time"]) if timed else float(r["wall_time"]))
+                  for r in rows if r["phase"] == "online"]
         offline = [(int(r["step"]), float(r["success_rate"])) for r in rows if r["phase"] == "offline"]
     except (KeyError, TypeError, ValueError) as e:
-        raise RunError(f"evals.csv is malformed ({e!r}); expected columns phase,step,success_rate,return,wall_time") from None
+        raise RunError(f"evals.csv is malformed ({e!r}); expected columns phase,step,success_rate,return,wall_time"
+                       "[,train_time]") from None
+    times = np.array([t for _, _, t in online])
+    if len(times) and (not np.isfinite(times).all() or (np.diff(times) < 0).any()):
+        line = 2 + next((k for k, r in enumerate(rows) if r["phase"] == "online"), 0)
+        raise RunError(f"evals.csv's online {'train_time' if timed else 'wall_time'} is not finite and increasing "
+                       f"(online rows from line {line}): a damaged or hand-edited file")
     if not online or online[0][0] != 0:
         raise RunError("no online evaluation at step 0 yet (still in its offline phase?)")
     if config.get("online_steps", 0) == 0:
@@ -121,6 +137,7 @@ def read_offline(job_dir: Path) -> tuple[str, str, np.ndarray, np.ndarray]:
     job_dir = Path(job_dir)
     try:
         config = json.loads((job_dir / "config.json").read_text())
+        task = config["env"]
         with open(job_dir / "evals.csv") as f:
             rows = [(int(r["step"]), float(r["success_rate"])) for r in csv.DictReader(f) if r["phase"] == "offline"]
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
@@ -128,7 +145,7 @@ def read_offline(job_dir: Path) -> tuple[str, str, np.ndarray, np.ndarray]:
     if not rows:
         raise RunError(f"{job_dir}: no offline-phase evaluations (--offline-eval-every 0?)")
     steps, success = (np.array(c) for c in zip(*rows))
-    return config["env"], config.get("algo", "?"), steps, success
+    return task, config.get("algo", "?"), steps, success
 
 
 def run_metrics(run: Run, windows: str = "scaled") -> dict[str, float]:
@@ -351,6 +368,23 @@ def performance_profile(scores: dict[str, np.ndarray], taus: np.ndarray, reps: i
 
     with quiet_arch():
         return rly.create_performance_profile(scores, taus, reps=reps)
+
+
+def write_output(path: Path, write) -> None:
+    """write(tmp) makes the file at a temporary name beside path (the same extension, for matplotlib), renamed over
+    path once complete: an interrupted tool leaves the last whole file, and a path that cannot be written (or an
+    image format matplotlib does not know) is said in one line with exit status 2."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except (OSError, ValueError) as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e).splitlines()[0]
+        print(f"error: cannot write {path}: {why}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def load_runs(run_dirs: list[Path]) -> tuple[list[Run], list[str]]:

@@ -13,6 +13,9 @@ import csv
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import metrics  # noqa: E402
+
 
 def read_scalars(run_dir: Path, tags: list[str]) -> dict[str, dict[int, float]]:
     """tag -> {step: value} from the run's TensorBoard events (the last value where a step repeats, as on resume)."""
@@ -33,11 +36,15 @@ def write_scalars(run_dir: Path, tags: list[str]) -> Path:
     series = read_scalars(run_dir, tags)
     steps = sorted(set().union(*(s.keys() for s in series.values())))
     path = Path(run_dir) / "scalars.csv"
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["step", *tags])
-        for step in steps:
-            writer.writerow([step, *(f"{series[t][step]:.6g}" if step in series[t] else "" for t in tags)])
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["step", *tags])
+            for step in steps:
+                writer.writerow([step, *(f"{series[t][step]:.6g}" if step in series[t] else "" for t in tags)])
+
+    metrics.write_output(path, write)
     return path
 
 

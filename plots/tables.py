@@ -233,6 +233,10 @@ def markdown(table: dict) -> str:
 
 
 def write_csv(table: dict, path: Path) -> None:
+    metrics.write_output(path, lambda tmp: write_csv_to(table, tmp))
+
+
+def write_csv_to(table: dict, path: Path) -> None:
     r = lambda x: "" if x == "" else round(x, 6)  # noqa: E731  (float noise out of the file)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -275,8 +279,12 @@ def main(argv: list[str] | None = None) -> str:
     text = markdown(table)
     print(text)
     if a.out:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "tables.md").write_text(text)
+        try:
+            a.out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            print(f"error: cannot make the folder {a.out}: {e.strerror or e}", file=sys.stderr)
+            raise SystemExit(2) from None
+        metrics.write_output(a.out / "tables.md", lambda tmp: tmp.write_text(text))
         write_csv(table, a.out / "tables.csv")
         print(f"wrote {a.out / 'tables.md'} and {a.out / 'tables.csv'}", file=sys.stderr)
     return text

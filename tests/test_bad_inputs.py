@@ -1,0 +1,415 @@
+"""Bad inputs and faults a new user meets, each answered in one line before anything is written: a folder of the
+user's is never taken for a run, a checkpoint says what wrote it, a dataset's bad row is named where it is in the
+file, tables and sweeps refuse what would mislabel or hang (issue 46; algos/README.md, "What is refused")."""
+
+import dataclasses
+import importlib
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+import data
+from conftest import HANG_S, ROOT, tiny_args
+
+ALGOS = ROOT / "algos"
+sys.path.insert(0, str(ROOT / "plots"))
+
+
+def refused(call, says):
+    """call() exits with status 2 and a one-line message holding `says`."""
+    with pytest.raises(SystemExit) as refusal:
+        call()
+    message = str(refusal.value)
+    assert refusal.value.code == 2 and "\n" not in message and says in message, (refusal.value.code, message)
+    return message
+
+
+@pytest.fixture
+def no_dataset(monkeypatch):
+    def load_dataset(*args, **kwargs):
+        raise AssertionError("the dataset was loaded before the refusal")
+
+    monkeypatch.setattr(data, "load_dataset", load_dataset)
+
+
+def snapshot(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+# ---- 1. --overwrite removes only what a run wrote ----
+def test_overwrite_never_removes_a_users_files(tmp_path, no_dataset):
+    import cql
+
+    mine = tmp_path / "mine"
+    (mine / "diagnostics").mkdir(parents=True)
+    (mine / "config.json").write_text(json.dumps({"env": "pointmaze-umaze", "lr": 3e-4}))  # the user's own settings
+    for name in ("evals.csv", "notes.tmp", "events.out.tfevents.1.host", "diagnostics/my_plot.png"):
+        (mine / name).write_text("the user's own")
+    before = snapshot(mine)
+    for overwrite in (False, True):
+        refused(lambda: cql.main(tiny_args(cql, tmp_path, "mine", overwrite=overwrite)), "holds files that are not a run's")
+    assert snapshot(mine) == before
+
+
+def test_overwrite_replaces_a_run_but_keeps_what_the_user_added(pointmaze_data, tmp_path):
+    import cql
+
+    run = cql.main(tiny_args(cql, tmp_path, "run", online_steps=0, diagnostics=True))
+    (run / "notes.txt").write_text("the user's own")
+    (run / "diagnostics").mkdir(exist_ok=True)
+    (run / "diagnostics" / "figure.png").write_text("the user's own")
+    before = snapshot(run)
+    refused(lambda: cql.main(tiny_args(cql, tmp_path, "run", overwrite=True)), "files that are not a run's (diagnostics, notes.txt)")
+    assert snapshot(run) == before
+    (run / "notes.txt").unlink()
+    shutil.rmtree(run / "diagnostics")
+    cql.main(tiny_args(cql, tmp_path, "run", seed=1, overwrite=True, online_steps=0))
+    assert json.loads((run / "config.json").read_text())["seed"] == 1
+
+
+# ---- 2. --resume keeps every flag it is not given ----
+def test_resume_keeps_the_runs_threads_and_device(tmp_path, no_dataset):
+    import cql
+
+    run = tmp_path / "run"
+    run.mkdir()
+    config = {"algo": "cql", **dataclasses.asdict(tiny_args(cql, tmp_path, "run", threads=1))}
+    (run / "config.json").write_text(json.dumps(config))
+    resumed = cql.resolve_args(["--resume", str(run)])
+    assert (resumed.threads, resumed.device) == (1, "cpu")
+    assert cql.resolve_args(["--resume", str(run), "--threads", "2"]).threads == 2  # passed: it applies
+
+
+# ---- 3. and 6. datasets ----
+def door_hdf5(path: Path, rows: int = 12, **columns):
+    """A D4RL-format door-binary file: two 6-step trajectories, the first never succeeding (Cal-QL's processing drops
+    it), the second succeeding at its step 3; columns overrides any key."""
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(rows + 1, 39)).astype(np.float32)
+    rewards = -np.ones(rows)
+    rewards[rows // 2 + 3] = 0.0
+    cols = dict(observations=obs[:-1], next_observations=obs[1:], actions=rng.uniform(-1, 1, (rows, 28)),
+                rewards=rewards, terminals=np.zeros(rows, bool), timeouts=np.arange(rows) % 6 == 5)
+    cols.update(columns)
+    with h5py.File(path, "w") as f:
+        for key, value in cols.items():
+            f[key] = value
+    return cols
+
+
+def refuses_dataset(path, says, task="door-binary"):
+    with pytest.raises(data.DatasetError) as err:
+        data.load_dataset(task, str(path))
+    assert says in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_infinite_actions_are_refused_not_clipped(tmp_path):
+    path = tmp_path / "inf.hdf5"
+    actions = np.random.default_rng(1).uniform(-1, 1, (12, 28))
+    actions[9, 4] = -np.inf
+    door_hdf5(path, actions=actions)
+    refuses_dataset(path, "key 'actions' holds a non-finite value (nan or inf), first at row 9 of the file")
+
+
+def test_a_bad_value_is_named_at_its_row_in_the_file(tmp_path):
+    """Row 8 of the file is row 2 of what Cal-QL's processing keeps (the first trajectory never succeeds)."""
+    path = tmp_path / "nan.hdf5"
+    cols = door_hdf5(path)
+    cols["observations"][8, 0] = np.nan
+    door_hdf5(path, observations=cols["observations"])
+    refuses_dataset(path, "first at row 8 of the file")
+
+
+@pytest.mark.parametrize("change, says", [
+    (lambda c: dict(next_observations=c["next_observations"][:-1]), "key 'next_observations' has 11 rows but"),
+    (lambda c: dict(next_observations=c["next_observations"][:, :38]), "each row needs the same width"),
+    (lambda c: dict(rewards=np.array([b"-1"] * 12)), "key 'rewards' holds |S2 values, not numbers"),
+])
+def test_hdf5_columns_that_disagree_are_refused(tmp_path, change, says):
+    path = tmp_path / "bad.hdf5"
+    door_hdf5(path, **change(door_hdf5(path)))
+    refuses_dataset(path, says)
+
+
+def test_a_damaged_hdf5_is_refused_in_one_line(tmp_path):
+    path = tmp_path / "damaged.hdf5"
+    door_hdf5(path, rows=600)
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2: len(raw) // 2 + 4096] = b"\xff" * 4096  # inside the data, past the header h5py opens
+    path.write_bytes(bytes(raw))
+    with pytest.raises(data.DatasetError) as err:
+        data.load_dataset("door-binary", str(path))
+    assert "\n" not in str(err.value) and ("cannot be read" in str(err.value) or "non-finite" in str(err.value)
+                                           or "not a readable" in str(err.value)), str(err.value)
+
+
+def awac_npy(path: Path, **changes):
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(7, 39))
+    rewards = -np.ones(6)
+    rewards[4] = 0.0
+    trajectory = dict(observations=obs[:-1], next_observations=obs[1:], actions=rng.uniform(-1, 1, (6, 28)),
+                      rewards=rewards)
+    trajectory.update(changes)
+    np.save(path, np.array([trajectory], dtype=object), allow_pickle=True)
+
+
+def test_awac_trajectories_whose_columns_disagree_are_refused(tmp_path):
+    path = tmp_path / "demo.npy"
+    awac_npy(path)
+    assert len(data.load_dataset("door-binary", str(path))) == 5  # cut after its last success
+    obs = np.random.default_rng(0).normal(size=(7, 39))
+    awac_npy(path, actions=np.zeros((5, 28)))
+    refuses_dataset(path, "trajectory 0: its keys disagree (observations 6, next_observations 6, actions 5")
+    awac_npy(path, observations=np.roll(obs[:-1], 1, axis=0))  # observations shifted one row against the rest
+    refuses_dataset(path, "next_observations[t] differs from observations[t + 1] at 5 of its 5 steps")
+    actions = np.zeros((6, 28))
+    actions[2, 3] = np.inf
+    awac_npy(path, actions=actions)
+    refuses_dataset(path, "key 'actions' holds a non-finite value (nan or inf), first at row 2 of trajectory 0")
+
+
+def test_what_the_processing_drops_is_said(tmp_path, capsys):
+    path = tmp_path / "terminal-everywhere.hdf5"
+    door_hdf5(path, terminals=np.ones(12, bool))
+    loaded = data.load_dataset("door-binary", str(path))
+    assert len(loaded) == 1 and "Cal-QL's processing kept 1 of 12 rows (1 of 12 trajectories" in capsys.readouterr().out
+
+
+def test_a_folder_or_an_unknown_file_as_dataset_is_refused(tmp_path):
+    refuses_dataset(tmp_path, "a folder; give a D4RL-format .hdf5 file")
+    (tmp_path / "data.csv").write_text("1,2,3")
+    refuses_dataset(tmp_path / "data.csv", "a file neither .hdf5 / .h5 (D4RL format) nor .npy")
+
+
+# ---- 4. and 5. checkpoints ----
+@pytest.fixture
+def pretrained(pointmaze_data, tmp_path):
+    import cql
+
+    return cql.main(tiny_args(cql, tmp_path, "offline", online_steps=0))
+
+
+def test_a_checkpoint_with_nan_weights_is_refused(pretrained, tmp_path):
+    import anchor
+
+    for name in ("offline.pt", "checkpoint.pt"):
+        checkpoint = torch.load(pretrained / name, weights_only=False)
+        checkpoint["agent"]["actor"][next(iter(checkpoint["agent"]["actor"]))].view(-1)[0] = float("nan")
+        torch.save(checkpoint, pretrained / name)
+    refused(lambda: anchor.main(tiny_args(anchor, tmp_path, "online", load_offline=str(pretrained / "offline.pt"))),
+            "1 of the agent's tensors hold NaN or inf (actor.")
+    assert not (tmp_path / "online").exists()
+    import cql
+
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])), "hold NaN or inf")
+
+
+def test_a_checkpoint_says_what_wrote_it(pretrained, tmp_path):
+    import anchor
+    import cql
+
+    checkpoint = torch.load(pretrained / "checkpoint.pt", weights_only=False)
+    assert (checkpoint["algo"], checkpoint["torch_version"]) == ("cql", torch.__version__)
+    assert checkpoint["architecture"]["num_critics"] == 3
+    other = tmp_path / "anchor-run"
+    other.mkdir()
+    config = json.loads((pretrained / "config.json").read_text())
+    shutil.copy(pretrained / "checkpoint.pt", other)  # cql.py's checkpoint in a run directory of anchor.py
+    (other / "config.json").write_text(json.dumps({**config, **{k: v for k, v in dataclasses.asdict(
+        anchor.preset("pointmaze-umaze")).items() if k not in config}, "algo": "anchor", "run_dir": str(other)}))
+    refused(lambda: anchor.main(anchor.resolve_args(["--resume", str(other)])), "a checkpoint of cql.py, not of anchor.py")
+    (pretrained / "config.json").write_text(json.dumps({**config, "num_critics": 4}))  # config.json edited
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])),
+            "does not fit this run: num_critics: checkpoint 3, this run 4 (was config.json edited")
+
+
+def test_a_partial_copy_is_told_apart_from_another_torch_version(pretrained):
+    import cql
+
+    path = pretrained / "checkpoint.pt"
+    whole = path.read_bytes()
+    with zipfile.ZipFile(path) as archive:
+        members = [(info, archive.read(info)) for info in archive.infolist()]
+    newer = pretrained / "newer.pt"
+    with zipfile.ZipFile(newer, "w") as archive:  # the archive's format version set past what this torch reads
+        for info, content in members:
+            archive.writestr(info, b"99\n" if info.filename.endswith("/version") else content)
+    refused(lambda: cql.read_checkpoint(newer, "--resume"), "a complete torch archive that this torch")
+    path.write_bytes(whole[: len(whole) // 2])
+    refused(lambda: cql.read_checkpoint(path, "--resume"), "not a readable checkpoint (")
+
+
+# ---- 7. tables ----
+def write_run(folder: Path, config: dict, evals: str) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(config))
+    (folder / "evals.csv").write_text(evals)
+    return folder
+
+
+CONFIG = {"algo": "cql", "env": "pointmaze-umaze", "online_steps": 100, "offline_steps": 10, "seed": 0}
+
+
+def test_tables_refuse_a_cut_line_and_a_config_without_env(tmp_path):
+    import metrics
+
+    header = "phase,step,success_rate,return,wall_time\n"
+    cut = write_run(tmp_path / "cut", CONFIG, header + "online,0,0.5,1.0,1766000000.5\nonline,100,0.5,1.0,17660")
+    with pytest.raises(metrics.RunError, match="evals.csv ends inside a line"):
+        metrics.read_run(cut)
+    back = write_run(tmp_path / "back", CONFIG, header + "online,0,0.5,1.0,1766000000.5\nonline,100,0.5,1.0,17660\n")
+    with pytest.raises(metrics.RunError, match="is not finite and increasing"):
+        metrics.read_run(back)
+    no_env = write_run(tmp_path / "no-env", {k: v for k, v in CONFIG.items() if k != "env"},
+                       header + "online,0,0.5,1.0,1.0\nonline,100,0.5,1.0,2.0\n")
+    with pytest.raises(metrics.RunError, match="config.json has no 'env'"):
+        metrics.read_run(no_env)
+
+
+def test_c2_counts_training_time_not_a_stop(tmp_path):
+    import metrics
+
+    rows = "phase,step,success_rate,return,wall_time,train_time\n" \
+           "online,0,0.5,1.0,1000.0,10.0\nonline,100,0.5,1.0,8200.0,3610.0\n"  # stopped for an hour between the two
+    run = metrics.read_run(write_run(tmp_path / "resumed", CONFIG, rows))
+    assert metrics.run_metrics(run)["hours"] == pytest.approx(1.0)
+
+
+def test_a_resumed_runs_train_time_excludes_the_stop(pointmaze_data, tmp_path, monkeypatch):
+    import cql
+
+    at_safe_point = cql.StopSignal.at_safe_point
+
+    def sigterm_at_30(self, save, run_dir, phase, step):  # as a SIGTERM at offline step 30 would
+        if (phase, step) == ("offline", 30):
+            self.received = signal.SIGTERM
+        at_safe_point(self, save, run_dir, phase, step)
+
+    monkeypatch.setattr(cql.StopSignal, "at_safe_point", sigterm_at_30)
+    with pytest.raises(SystemExit):
+        cql.main(tiny_args(cql, tmp_path, "run"))
+    monkeypatch.setattr(cql.StopSignal, "at_safe_point", at_safe_point)
+    time.sleep(1.5)  # stopped
+    run = cql.main(cql.resolve_args(["--resume", str(tmp_path / "run")]))
+    rows = [line.split(",") for line in (run / "evals.csv").read_text().splitlines()]
+    assert rows[0][-2:] == ["wall_time", "train_time"] and rows[1][:2] == ["offline", "30"]
+    (first_wall, first_train), (last_wall, last_train) = (map(float, rows[k][-2:]) for k in (1, -1))
+    assert 0 < last_train - first_train < last_wall - first_wall - 1.0  # the 1.5 s stop is not training
+
+
+def test_a_plot_refuses_an_output_it_cannot_write(tmp_path, capsys):
+    import curves
+    import tables
+
+    run = write_run(tmp_path / "run", CONFIG, "phase,step,success_rate,return,wall_time\n"
+                    "online,0,0.5,1.0,1.0\nonline,100,0.5,1.0,2.0\n")
+    (tmp_path / "a-file").write_text("")
+    for call in (lambda: curves.main([str(run), "-o", str(tmp_path / "a-file" / "out.png")]),
+                 lambda: curves.main([str(run), "-o", str(tmp_path / "out.unknown-format")]),
+                 lambda: tables.main([str(run), "-o", str(tmp_path / "a-file" / "tables")])):
+        with pytest.raises(SystemExit) as err:
+            call()
+        assert err.value.code == 2
+        lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+        assert len(lines) == 1 and "cannot" in lines[0], lines
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+# ---- 8. sweeps ----
+GRID = """root = "{root}"
+tasks = ["pointmaze-umaze"]
+seeds = [0, 1]
+algos = ["cql"]
+[flags]
+offline-steps = 20
+{extra}
+"""
+
+
+@pytest.mark.parametrize("extra, says", [("seed = 5", "`seed` cannot be a flag of a grid: it is set by `seeds`"),
+                                         ("env = \"pointmaze-large\"", "`env` cannot be a flag of a grid"),
+                                         ("run-dir = \"x\"", "`run-dir` cannot be a flag")])
+def test_a_grid_cannot_set_what_names_its_folders(tmp_path, extra, says):
+    import sweep
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text(GRID.format(root=tmp_path / "runs", extra=extra))
+    with pytest.raises(sweep.GridError, match=re.escape(says)):
+        sweep.load_grid(grid)
+
+
+@pytest.mark.parametrize("flags, says", [(["--max-parallel", "0"], "--max-parallel 0: must be a whole number >= 1"),
+                                         (["--poll-s", "-1"], "--poll-s -1.0: must be a finite number of seconds > 0")])
+def test_sweep_numbers_outside_their_domain_are_refused(tmp_path, flags, says):
+    grid = tmp_path / "grid.toml"
+    grid.write_text(GRID.format(root=tmp_path / "runs", extra=""))
+    done = subprocess.run([sys.executable, str(ALGOS / "sweep.py"), str(grid), *flags], capture_output=True, text=True,
+                          timeout=HANG_S)
+    assert done.returncode == 2 and done.stderr.strip() == f"error: {says}", done.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_relative_root_is_under_the_repository_wherever_the_sweep_starts(tmp_path, monkeypatch):
+    import sweep
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text(GRID.format(root="runs/sweeps/relative", extra=""))
+    monkeypatch.chdir(tmp_path)
+    jobs = sweep.load_grid(grid)
+    assert all(j.run_dir.is_absolute() and j.run_dir.is_relative_to(ROOT / "runs" / "sweeps" / "relative") for j in jobs)
+    assert sweep.load_grid(grid, root="here")[0].run_dir.is_relative_to(tmp_path / "here")  # --root: from the cwd
+
+
+# ---- 9. and 10. paths and messages ----
+def test_a_relative_dataset_and_checkpoint_are_stored_absolute(tmp_path, monkeypatch):
+    import cql
+
+    monkeypatch.chdir(tmp_path)
+    args = cql.resolve_args(["--env", "door-binary", "--dataset", "demos.npy,bc.npy", "--load-offline", "x/offline.pt"])
+    assert args.dataset == f"{tmp_path / 'demos.npy'},{tmp_path / 'bc.npy'}"
+    assert args.load_offline == str(tmp_path / "x" / "offline.pt")
+    assert cql.resolve_args(["--env", "door-binary", "--dataset", "D4RL/door/human-v2"]).dataset == "D4RL/door/human-v2"
+
+
+def test_messages_name_the_close_task_and_take_one_line(tmp_path, monkeypatch):
+    import cql
+
+    monkeypatch.setattr(data, "_network_reachable", lambda *a, **k: False)
+
+    message = refused(lambda: cql.resolve_args(["--env", "kitchen-mixd"]), "did you mean 'kitchen-mixed'?")
+    assert all(name in message for name in data.TASKS)
+    with pytest.raises(data.DatasetError) as err:
+        data.load_dataset("kitchen-mixed")  # not in the test's empty cache
+    assert "\n" not in str(err.value)
+    monkeypatch.setattr(data, "load_dataset", lambda *a, **k: pytest.fail("the dataset was loaded before the refusal"))
+    refused(lambda: cql.main(tiny_args(cql, tmp_path, env="pen-binary", maze_start=(1, 1))), "task 'pen-binary' has no maze")
+    refused(lambda: cql.main(dataclasses.replace(tiny_args(cql, tmp_path), device="mps")), "runs on cpu or cuda")
+
+
+@pytest.mark.parametrize("algo", ["cql", "sac", "iql"])
+def test_every_file_refuses_a_users_folder_and_keeps_resume_flags(algo, tmp_path, no_dataset):
+    """The shared checks are in every file (sac.py has its own restore_or_start)."""
+    module = importlib.import_module(algo)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.json").write_text("{}")
+    refused(lambda: module.main(tiny_args(module, tmp_path, "mine", overwrite=True)), "holds files that are not a run's")
+    assert (mine / "config.json").read_text() == "{}"
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"algo": algo, **dataclasses.asdict(tiny_args(module, tmp_path, "run",
+                                                                                               threads=1))}))
+    assert module.resolve_args(["--resume", str(run)]).threads == 1
