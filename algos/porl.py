@@ -111,6 +111,10 @@ class Args:
     # LOGGING
     eval_every: PosInt = 2_500  # online env steps between evaluations (and one at online step 0)
     eval_episodes: PosInt = 10  # episodes per evaluation (deterministic actions, separate eval env)
+    eval_starts: Literal["fixed", "fresh", "both"] = "fixed"
+    """start states of the evaluation episodes: fixed, the same ones at every evaluation (this project's bed); fresh,
+    new ones at every evaluation, as WSRL's one eval env seeded once per run (the thesis's protocol); both: each
+    evaluation plays both (evals.csv: success_rate and fresh_success_rate). Training is the same with any value"""
     eval_envs: NonNegInt = 0
     """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free, at
     most --eval-episodes; 1: one after the other in this process); the results are the same"""
@@ -608,10 +612,11 @@ def mixed_batch(online_buffer: ReplayBuffer, offline_buffer: ReplayBuffer, batch
 
 
 EVAL_SEED = 1_000_000  # eval episode k resets with EVAL_SEED + k: every evaluation sees the same starts
+FRESH_EVAL_SEED = 2_000_000  # --eval-starts fresh: the root of the fresh starts' own stream
 
 
-def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int,
-             device: torch.device) -> tuple[float, float]:
+def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int, device: torch.device,
+             seeds: list[int] | None = None) -> tuple[float, float]:
     """Mean success (the task's metric) and mean raw return of deterministic episodes: one after the other in
     this process (a TaskEnv) or --eval-envs at once in worker processes (a VectorEvalEnv), episode for episode
     the same results (the actor is asked for one env's action at a time either way)."""
@@ -619,8 +624,22 @@ def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int
     def policy(obs: np.ndarray) -> np.ndarray:
         return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0].cpu().numpy()
 
-    results = env.run_episodes(policy, [EVAL_SEED + k for k in range(episodes)])  # [(success, return)]
+    seeds = [EVAL_SEED + k for k in range(episodes)] if seeds is None else seeds
+    results = env.run_episodes(policy, seeds)  # [(success, return)]
     return float(np.mean([r[0] for r in results])), float(np.mean([r[1] for r in results]))
+
+
+def evaluations(args: Args, actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, phase: str, step: int,
+                device: torch.device) -> tuple[float, float, float, float]:
+    """One evaluation under --eval-starts: (success, return) on the fixed starts, then on fresh ones, NaN for a kind
+    not played. The fresh starts are new at every evaluation, as WSRL's eval env, seeded once per run, draws them;
+    here each episode's reset seed comes from a stream of their own keyed by (--seed, phase, step), so that a
+    resumed run plays the same episodes and nothing of training's random streams is drawn."""
+    fixed = evaluate(actor, env, args.eval_episodes, device) if args.eval_starts != "fresh" else (math.nan, math.nan)
+    if args.eval_starts == "fixed":
+        return (*fixed, math.nan, math.nan)
+    stream = np.random.SeedSequence([FRESH_EVAL_SEED, args.seed, int(phase == "online"), step])
+    return (*fixed, *evaluate(actor, env, args.eval_episodes, device, stream.generate_state(args.eval_episodes).tolist()))
 
 
 def policy_action(actor: Actor, obs: np.ndarray, device: torch.device) -> np.ndarray:
@@ -1314,6 +1333,7 @@ class Logger:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                 f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
         self.evals_path = run_dir / "evals.csv"
+        self.eval_starts = args.eval_starts
         self.eval_rows = state["eval_rows"]
         self._write_evals()
         self.last_success = float("nan")
@@ -1323,7 +1343,9 @@ class Logger:
         self.update_cost: float | None = None  # seconds per gradient step, measured
 
     def _write_evals(self) -> None:
-        write_csv(self.evals_path, ["phase", "step", "success_rate", "return", "wall_time", "train_time"], self.eval_rows)
+        fresh = ["fresh_success_rate", "fresh_return"] if self.eval_starts != "fixed" else []
+        write_csv(self.evals_path, ["phase", "step", "success_rate", "return", *fresh, "wall_time", "train_time"],
+                  self.eval_rows)
 
     def train_time(self) -> float:
         """Seconds this run has trained (evaluations included), summed over its processes: a stop is not counted."""
@@ -1334,14 +1356,21 @@ class Logger:
         for k, v in values.items():
             self.writer.add_scalar(k, v, step)
 
-    def eval(self, phase: str, step: int, success: float, ret: float) -> None:
-        self.eval_rows.append({"phase": phase, "step": step, "success_rate": success, "return": ret,
-                               "wall_time": round(time.time(), 3), "train_time": round(self.train_time(), 3)})
+    def eval(self, phase: str, step: int, success: float, ret: float, fresh_success: float = math.nan,
+             fresh_return: float = math.nan) -> None:
+        """One evaluation: on the fixed starts and (--eval-starts fresh or both) on fresh ones; NaN: not played."""
+        played = {"success_rate": success, "return": ret, "fresh_success_rate": fresh_success,
+                  "fresh_return": fresh_return}
+        played = {k: v for k, v in played.items() if not math.isnan(v)}
+        self.eval_rows.append({"phase": phase, "step": step, **played, "wall_time": round(time.time(), 3),
+                               "train_time": round(self.train_time(), 3)})
         self._write_evals()
         prefix = "offline" if phase == "offline" else "eval"
-        self.scalars({f"{prefix}/success_rate": success, f"{prefix}/return": ret}, step)
-        self.last_success = success
-        print(f"[{phase} {step}] eval success {success:.2f}  return {ret:.1f}", flush=True)
+        self.scalars({f"{prefix}/{k}": v for k, v in played.items()}, step)
+        self.last_success = success if not math.isnan(success) else fresh_success
+        fresh = f"  fresh starts: success {fresh_success:.2f}  return {fresh_return:.1f}" if "fresh_return" in played else ""
+        fixed = f" success {success:.2f}  return {ret:.1f}" if "return" in played else ""
+        print(f"[{phase} {step}] eval{fixed}{fresh}", flush=True)
 
     def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int,
                  updates_left: int) -> float | None:
@@ -1426,7 +1455,7 @@ def main(args: Args) -> Path:
                 logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
                 last_log = step
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
-                logger.eval("offline", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+                logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
                 save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
             if step % args.checkpoint_every == 0 and step < args.offline_steps:
@@ -1453,7 +1482,7 @@ def main(args: Args) -> Path:
     while state["step"] < args.online_steps:
         step = state["step"]
         if step % args.eval_every == 0:
-            logger.eval("online", step, *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+            logger.eval("online", step, *evaluations(args, agent.actor, eval_env, "online", step, device))
         if diagnostics:
             diagnostics.snapshot(agent, step)
         presampling = step < args.presample_steps
@@ -1494,7 +1523,7 @@ def main(args: Args) -> Path:
                 save("checkpoint.pt")
             stop.at_safe_point(save, run_dir, "online", step)
             obs = env.reset(seed=episode_seed(args, state["episode"]))
-    logger.eval("online", state["step"], *evaluate(agent.actor, eval_env, args.eval_episodes, device))
+    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
     save("final.pt")
     state["finished"] = True
     save("checkpoint.pt")

@@ -217,6 +217,8 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.json and evals.csv)")
     p.add_argument("-o", "--out", type=Path, required=True, help="image file to write (.png, .pdf, .svg)")
+    p.add_argument("--eval-starts", choices=list(metrics.EVAL_STARTS), default="fixed",
+                   help="which evaluations to draw: fixed start states (the bed's) or fresh ones (WSRL's)")
     p.add_argument("--offline", action="store_true", help="add the offline-phase curves of the loaded offline jobs")
     p.add_argument("--profile", type=Path, default=None, help="also write the performance profile to this image file")
     p.add_argument("--name", nargs=2, action="append", metavar=("LABEL", "NAME"),
@@ -231,7 +233,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     a = p.parse_args(argv)
     if a.reference and not a.group:
         p.error("--reference needs --group (without groups every column is in the one row already)")
-    runs = metrics.runs_from_arguments(a.runs)
+    runs = metrics.runs_from_arguments(a.runs, a.eval_starts)
     names = metrics.parse_names(a.name)
     titles = plot(runs, a.out, offline=a.offline, names=names, groups=a.group, reference=a.reference, factor=a.factor)
     print(f"wrote {a.out}: panels {', '.join(titles)}")

@@ -42,10 +42,14 @@ LATE_START = 350_000 / THESIS_ONLINE_STEPS  # start of the asymptotic window and
 # numbers are the same with and without --diagnostics, at any --log-every or --eval-envs; tested), and the
 # speed options that compute the same function (--compile, and older runs' --factor-first-layer: other float rounding).
 NOT_A_SETTING = {"seed", "run_dir", "resume", "load_offline", "threads", "device", "track", "wandb_project", "env",
+                 "eval_starts",  # which start states the evaluations played: the table's --eval-starts picks one
                  "dataset", "compile", "compile_mode", "diagnostics", "snapshot_every", "snapshot_until", "log_every",
                  "checkpoint_every", "eval_envs", "save_offline_every", "factor_first_layer", "overwrite"}
 METRICS = ("offline", "cf_early", "cf_all", "asymptotic", "final", "final_350", "end", "hours")
 WINDOWS = ("scaled", "thesis")
+# --eval-starts: which evaluations a table reads. fixed: the same start states at every evaluation (evals.csv's
+# success_rate, this project's bed); fresh: new ones at every evaluation, WSRL's protocol (fresh_success_rate)
+EVAL_STARTS = {"fixed": "success_rate", "fresh": "fresh_success_rate"}
 
 
 class RunError(ValueError):
@@ -85,8 +89,9 @@ class Run:
         return len(self.steps) > 0 and self.steps[-1] >= self.online_steps
 
 
-def read_run(run_dir: Path) -> Run:
-    """A run's evaluations; RunError says why a directory has none (not a run, not online yet, bad file)."""
+def read_run(run_dir: Path, starts: str = "fixed") -> Run:
+    """A run's evaluations on the starts of --eval-starts (fixed or fresh); RunError says why a directory has none
+    (not a run, not online yet, bad file, no evaluation on those starts)."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError("not a directory")
@@ -110,9 +115,13 @@ def read_run(run_dir: Path) -> Run:
         raise RunError(f"evals.csv ends inside a line (line {text.count(chr(10)) + 1}): a copy cut short? copy it again")
     try:
         timed = all(r.get("train_time") not in (None, "") for r in rows if r["phase"] == "online")
-        online = [(int(r["step"]), float(r["success_rate"]), float(r["train_time"]) if timed else float(r["wall_time"]))
+        column = EVAL_STARTS[starts]
+        if any(r.get(column) in (None, "") for r in rows if r["phase"] == "online"):
+            raise RunError(f"no evaluation on {starts} start states (evals.csv has no {column}: the run's --eval-starts "
+                           f"was {config.get('eval_starts', 'fixed')})")
+        online = [(int(r["step"]), float(r[column]), float(r["train_time"]) if timed else float(r["wall_time"]))
                   for r in rows if r["phase"] == "online"]
-        offline = [(int(r["step"]), float(r["success_rate"])) for r in rows if r["phase"] == "offline"]
+        offline = [(int(r["step"]), float(r[column])) for r in rows if r["phase"] == "offline" and r.get(column)]
     except (KeyError, TypeError, ValueError) as e:
         raise RunError(f"evals.csv is malformed ({e!r}); expected columns phase,step,success_rate,return,wall_time"
                        "[,train_time]") from None
@@ -387,23 +396,23 @@ def write_output(path: Path, write) -> None:
         raise SystemExit(2) from None
 
 
-def load_runs(run_dirs: list[Path]) -> tuple[list[Run], list[str]]:
+def load_runs(run_dirs: list[Path], starts: str = "fixed") -> tuple[list[Run], list[str]]:
     """The runs that give numbers, and a line per directory skipped with its reason."""
     runs, skipped = [], []
     for d in run_dirs:
         try:
-            runs.append(read_run(d))
+            runs.append(read_run(d, starts))
         except RunError as e:
             skipped.append(f"skipping {d}: {e}")
     return runs, skipped
 
 
-def runs_from_arguments(run_dirs: list[Path]) -> list[Run]:
+def runs_from_arguments(run_dirs: list[Path], starts: str = "fixed") -> list[Run]:
     """The command-line scripts' load: the runs that give numbers, each skipped directory said on stderr, and a
     clear stop when none is left."""
     import sys
 
-    runs, skipped = load_runs(run_dirs)
+    runs, skipped = load_runs(run_dirs, starts)
     for line in skipped:
         print(line, file=sys.stderr)
     if not runs:

@@ -195,6 +195,9 @@ def aggregate_label(table: dict) -> str:
 
 def markdown(table: dict) -> str:
     cols, out = table["columns"], [table["note"], ""]
+    if table.get("eval_starts") == "fresh":  # the default (fixed starts) is the bed's and says nothing
+        out[:1] = [table["note"] + " Every number is on **fresh start states** (new at each evaluation, as WSRL's "
+                   "evaluation env draws them: the thesis's protocol), read from evals.csv's fresh_success_rate."]
     header = "| task | " + " | ".join(c + (" †" if table["unfinished"].get(c) else "") for c in cols) + " |"
     for key, metric, title, lower in table["tables"]:
         out += [f"**Table {key}: {title}** (mean ± SE over seeds)", "", header, "|---" * (len(cols) + 1) + "|"]
@@ -260,6 +263,9 @@ def main(argv: list[str] | None = None) -> str:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.json and evals.csv)")
     p.add_argument("-o", "--out", type=Path, default=None, help="also write OUT/tables.md and OUT/tables.csv")
+    p.add_argument("--eval-starts", choices=list(metrics.EVAL_STARTS), default="fixed",
+                   help="which evaluations to read: fixed, the same start states at every evaluation (the bed's); "
+                        "fresh, new ones at every evaluation (WSRL's, the thesis's; runs with --eval-starts fresh/both)")
     p.add_argument("--windows", choices=metrics.WINDOWS, default="scaled",
                    help="scaled: the thesis's windows scaled to the runs' online phase; thesis: its absolute steps")
     p.add_argument("--reference", default=None,
@@ -271,8 +277,9 @@ def main(argv: list[str] | None = None) -> str:
                    help="split each column by this setting (e.g. num_critics) and add a table of each column's change "
                         "between its levels; LABEL in --name is then the label without it")
     a = p.parse_args(argv)
-    runs = metrics.runs_from_arguments(a.runs)
+    runs = metrics.runs_from_arguments(a.runs, a.eval_starts)
     table = build(runs, a.windows, metrics.parse_names(a.name), a.factor)
+    table["eval_starts"] = a.eval_starts
     if a.reference is not None and a.reference not in table["columns"]:
         raise SystemExit(f"--reference {a.reference!r} is not a column; the columns: {', '.join(table['columns'])}")
     table["reference"] = a.reference or ("anchor" if "anchor" in table["columns"] else None)
