@@ -235,13 +235,13 @@ def test_eta_counts_the_updates_after_the_warmup(tmp_path, monkeypatch):
     monkeypatch.setattr(cql.time, "time", lambda: clock[0])
     args = tiny_args(tmp_path)
     Path(args.run_dir).mkdir(parents=True)
-    logger = cql.Logger(args, Path(args.run_dir), [])
+    logger = cql.Logger(args, Path(args.run_dir), {"eval_rows": []})
     clock[0] += 1000 * 0.001
     assert logger.progress("online", 1000, 15_000, 0, 1000, 14_000) is None  # no update timed yet: no guess
     clock[0] += 1000 * (0.001 + 0.002)
     assert logger.progress("online", 2000, 15_000, 1000, 1000, 13_000) == pytest.approx(39.0)
     # the offline phase times updates; a warm-up after it then has an ETA for the updates to come
-    offline = cql.Logger(args, Path(args.run_dir), [])
+    offline = cql.Logger(args, Path(args.run_dir), {"eval_rows": []})
     clock[0] += 500 * 0.004
     assert offline.progress("offline", 500, 1000, 500, 0, 500) == pytest.approx(2.0)
     clock[0] += 100 * 0.001
@@ -250,7 +250,7 @@ def test_eta_counts_the_updates_after_the_warmup(tmp_path, monkeypatch):
 
 
 def test_progress_line_shows_a_dash_before_the_first_evaluation(tmp_path, capsys):
-    logger = cql.Logger(tiny_args(tmp_path), tmp_path, [])
+    logger = cql.Logger(tiny_args(tmp_path), tmp_path, {"eval_rows": []})
     logger.progress("offline", 10, 100, 10, 0, 90)
     assert "success –  " in capsys.readouterr().out
     logger.eval("offline", 10, 0.5, 1.0)
