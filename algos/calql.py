@@ -13,6 +13,7 @@ Its offline.pt holds the whole agent (critics, targets, temperature, optimisers)
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import dataclasses
@@ -736,7 +737,7 @@ def resolve_args(argv: list[str] | None = None) -> Args:
             env = a.split("=", 1)[1]
     if env not in data.TASKS:
         refuse(data.unknown_task(env))
-    args = absolute_paths(tyro.cli(Args, default=preset(env), args=argv, description=__doc__))
+    args = absolute_paths(parse_flags(argv, preset(env)))
     if args.resume:  # an interrupted run continues with the settings it started with
         if not (Path(args.resume) / "config.json").exists():
             refuse(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
@@ -765,6 +766,23 @@ def resolve_args(argv: list[str] | None = None) -> Args:
                    + " cannot apply; start a new run with a fresh --run-dir (--help: what --resume takes)")
         args = resumed
     return args
+
+
+def parse_flags(argv: list[str], default: Args) -> Args:
+    """tyro's parse over the task's preset; a flag it cannot parse is refused in one line (tyro draws a box of up to
+    11), with its first suggestion for a mistyped name."""
+    said = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(said):
+            return tyro.cli(Args, default=default, args=argv, description=__doc__)
+    except SystemExit as parse_error:
+        if parse_error.code in (0, None):  # --help: its text went to stdout
+            raise
+        lines = [line.strip(" │╭╮╰╯") for line in said.getvalue().splitlines()][1:]  # below the box's title
+        parts = " ".join(lines).split("─" * 8)  # the box's sections: the message, the flag's help, ...
+        message = " ".join(parts[0].split()) or "the flags cannot be parsed"
+        guess = next((part.split(":", 1)[1].split()[0] for part in parts if "Perhaps you meant:" in part), "")
+        refuse(f"{message}{f'; perhaps you meant {guess}' if guess else ''} (--help lists every flag)")
 
 
 def absolute_paths(args: Args) -> Args:

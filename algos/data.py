@@ -732,9 +732,8 @@ def _assemble(task: Task, parts: list[tuple], layout: str, source: str) -> Offli
             raise DatasetError(f"{source}: no trajectory ever succeeds, so Cal-QL's processing leaves nothing")
         kept = sum(len(p[0]) for p in parts)
         if kept < 0.9 * rows:  # more than a small share dropped: said, so that a mislabelled file shows
-            print(f"[data] {source}: Cal-QL's processing kept {kept:,} of {rows:,} rows ({len(parts):,} of "
-                  f"{len(trajectories):,} trajectories: it drops those that never succeed and cuts each after its "
-                  "last success)", flush=True)
+            print(f"[data] {source}: Cal-QL's processing kept {kept:,} of {rows:,} rows (it drops the steps after a "
+                  "trajectory's last success, and trajectories that never succeed)", flush=True)
     obs, actions, raw, next_obs, terminals, ends = (np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(6))
     terminals = terminals.astype(bool)
     ends = ends.astype(bool) | terminals

@@ -267,6 +267,12 @@ def project(module, device, seconds: float, mode: str, eval_envs: int) -> None:
         print(f"{task_name:24s} {step_s * 1e3:7.2f}ms {update_s * 1e3:7.1f}ms {args.online_steps:13,d} {updates:9,d} "
               f"{eval_steps:11,d} {env_h:6.2f}h {update_h:7.2f}h {eval_h:6.2f}h {env_h + update_h + eval_h:7.2f}h",
               flush=True)
+        if env_h + update_h + eval_h > 24 and updates:  # the thesis's sizes (adroit: 10 critics of 3x512) on a CPU
+            budget_s = 24 * 3600 - (env_h + eval_h) * 3600  # what a one-day run leaves the updates
+            need = (f"an update in {budget_s / updates * 1e3:.1f} ms ({updates / budget_s:.0f} updates/s)"
+                    if budget_s > 0 else "faster env steps than these")
+            print(f"  {task_name}: {(env_h + update_h + eval_h) / 24:.1f} days here, out of reach; a one-day run needs "
+                  f"{need}: a GPU's job (tests/gpu_check.sh measures its rate)", flush=True)
 
 
 ROUNDS = 3

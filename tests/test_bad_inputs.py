@@ -185,7 +185,7 @@ def test_what_the_processing_drops_is_said(tmp_path, capsys):
     path = tmp_path / "terminal-everywhere.hdf5"
     door_hdf5(path, terminals=np.ones(12, bool))
     loaded = data.load_dataset("door-binary", str(path))
-    assert len(loaded) == 1 and "Cal-QL's processing kept 1 of 12 rows (1 of 12 trajectories" in capsys.readouterr().out
+    assert len(loaded) == 1 and "Cal-QL's processing kept 1 of 12 rows (it drops" in capsys.readouterr().out
 
 
 def test_a_folder_or_an_unknown_file_as_dataset_is_refused(tmp_path):
@@ -390,6 +390,9 @@ def test_messages_name_the_close_task_and_take_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr(data, "_network_reachable", lambda *a, **k: False)
 
     message = refused(lambda: cql.resolve_args(["--env", "kitchen-mixd"]), "did you mean 'kitchen-mixed'?")
+    for argv, says in ((["--seed", "abc"], "Error parsing --seed: invalid literal"),  # tyro's boxes of 9-11 lines
+                       (["--sed", "1"], "Unrecognized options: --sed, 1; perhaps you meant --seed")):
+        refused(lambda: cql.resolve_args(argv), says)
     assert all(name in message for name in data.TASKS)
     with pytest.raises(data.DatasetError) as err:
         data.load_dataset("kitchen-mixed")  # not in the test's empty cache
