@@ -646,9 +646,123 @@ def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | dat
         refuse(f"--maze-start / --maze-goal: {e}")
 
 
-# ---- checkpoints and logging ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
-# Flag checks and --resume: run by main before anything loads (Args and the presets are at the top).
+# ---- main ----
+# The method's loop, top to bottom: its lines that differ from cql.py's are the method.
+def main(args: Args) -> Path:
+    check_flags(args)  # a bad flag is refused before anything loads
+    device = torch_device(args)
+    run_dir = check_run_dir(args)  # one that cannot be written, or holds another run, is refused now too
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    # task and data (an --load-offline checkpoint is read first: a wrong file is refused before the dataset loads)
+    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM) if args.load_offline else None
+    offline = load_offline_data(args)
+    env, eval_env = make_envs(args, offline.layout)
+    obs_dim, act_dim = env.observation_dim, env.action_dim
+    offline_buffer = ReplayBuffer.from_offline(offline, device)
+    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "
+          f"device {device}, run dir {run_dir}", flush=True)
+
+    # agent, and the run's state: new, from --load-offline, or where --resume left off
+    agent = make_agent(args, obs_dim, act_dim, device)
+    update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
+    # online at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
+    online_update = update if args.utd == 1 else (
+        torch.compile(high_utd_update_step, mode=args.compile_mode) if args.compile else high_utd_update_step)
+    online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
+    expected = architecture(args, obs_dim, act_dim)
+    state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
+    if state is None:
+        return run_dir
+    logger = Logger(args, run_dir, state)
+    guard = FiniteGuard(run_dir, state["phase"], state["step"])
+    stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
+
+    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
+        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
+        save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
+
+    # offline phase: CQL on the dataset
+    if state["phase"] == "offline":
+        last_log = state["step"]
+        while state["step"] < args.offline_steps:
+            losses = update(agent, offline_buffer.sample(args.batch_size), args.alpha_off, args)
+            guard.update(losses, "offline", state["step"])
+            state["step"] = step = state["step"] + 1
+            if step % args.log_every == 0 or step == args.offline_steps:
+                guard.check("offline", step)
+                logger.scalars(losses, step)
+                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
+                last_log = step
+            if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
+                logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
+            if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
+                save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
+            if step % args.checkpoint_every == 0 and step < args.offline_steps:
+                save("checkpoint.pt")
+            stop.at_safe_point(save, run_dir, "offline", step)
+        save("offline.pt")
+        state.update(phase="online", step=0, episode=0)
+        save("checkpoint.pt")
+
+    # online phase: warm-up with the frozen pretrained policy, then UTD updates from the online buffer only
+    set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
+    critic_shift, diagnostics = critic_shift_and_diagnostics(args, agent, run_dir, state, act_dim, device)
+
+    obs = env.reset(seed=episode_seed(args, state["episode"]))
+    last_log, updates_since_log, next_action = state["step"], 0, None
+    while state["step"] < args.online_steps:
+        step = state["step"]
+        if step % args.eval_every == 0:
+            logger.eval("online", step, *evaluations(args, agent.actor, eval_env, "online", step, device))
+        if diagnostics:
+            diagnostics.snapshot(agent, step)
+        action = policy_action(agent.actor, obs, device) if next_action is None else next_action
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        # time-limit ends are not terminal: they are bootstrapped
+        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
+        obs = next_obs
+        state["step"] = step = step + 1
+        # --act-before-update: the next action before this step's update, so that on a GPU the env step overlaps it
+        next_action = (policy_action(agent.actor, obs, device) if args.act_before_update and step < args.online_steps
+                       and not (terminated or truncated) else None)
+        # one batch of utd minibatches; none before the online buffer holds it (WSRL's finetune.py), from a zero
+        # warm-up too
+        if step > args.warmup_steps and online_buffer.size >= args.batch_size * args.utd:
+            batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * args.utd, args.offline_ratio)
+            losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
+            guard.update(losses, "online", step)
+            updates_since_log += args.utd
+        if step % args.log_every == 0:
+            guard.check("online", step)
+            if updates_since_log:  # the last update's losses, and the diagnostics
+                logger.scalars({**losses, **(diagnostics.log(agent, step) if diagnostics else {})}, step)
+            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
+                            args.utd * (args.online_steps - max(step, args.warmup_steps)))
+            last_log, updates_since_log = step, 0
+        if terminated or truncated:
+            state["episode"] += 1
+            if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
+                state["checkpointed"] = step
+                save("checkpoint.pt")
+            stop.at_safe_point(save, run_dir, "online", step)
+            obs = env.reset(seed=episode_seed(args, state["episode"]))
+    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
+    save("final.pt")
+    state["finished"] = True
+    save("checkpoint.pt")
+    for opened in (logger, env, eval_env, stop):
+        opened.close()
+    return run_dir
+
+
+
+# ---- run bookkeeping ----
+# Not the method: nothing below is read to follow it, and it is the same, byte for byte, in every file that has it,
+# except what algos/README.md lists as a file's own. What main calls to check the flags, start or resume the run, save
+# and stop safely: refusals, --resume, the run directory and its lock, signals, atomic writes, checkpoints, the
+# finite guard, the diagnostics and the logger (Python looks names up when main runs, so main may call them here).
 DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
     "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
@@ -1394,117 +1508,6 @@ class Logger:
         self.writer.close()
         if self.wandb:
             self.wandb.finish()
-
-
-# ---- main ----
-# The method's loop, top to bottom: its lines that differ from cql.py's are the method.
-def main(args: Args) -> Path:
-    check_flags(args)  # a bad flag is refused before anything loads
-    device = torch_device(args)
-    run_dir = check_run_dir(args)  # one that cannot be written, or holds another run, is refused now too
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
-
-    # task and data (an --load-offline checkpoint is read first: a wrong file is refused before the dataset loads)
-    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM) if args.load_offline else None
-    offline = load_offline_data(args)
-    env, eval_env = make_envs(args, offline.layout)
-    obs_dim, act_dim = env.observation_dim, env.action_dim
-    offline_buffer = ReplayBuffer.from_offline(offline, device)
-    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "
-          f"device {device}, run dir {run_dir}", flush=True)
-
-    # agent, and the run's state: new, from --load-offline, or where --resume left off
-    agent = make_agent(args, obs_dim, act_dim, device)
-    update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
-    # online at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
-    online_update = update if args.utd == 1 else (
-        torch.compile(high_utd_update_step, mode=args.compile_mode) if args.compile else high_utd_update_step)
-    online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
-    expected = architecture(args, obs_dim, act_dim)
-    state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
-    if state is None:
-        return run_dir
-    logger = Logger(args, run_dir, state)
-    guard = FiniteGuard(run_dir, state["phase"], state["step"])
-    stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
-
-    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
-        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
-        save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
-
-    # offline phase: CQL on the dataset
-    if state["phase"] == "offline":
-        last_log = state["step"]
-        while state["step"] < args.offline_steps:
-            losses = update(agent, offline_buffer.sample(args.batch_size), args.alpha_off, args)
-            guard.update(losses, "offline", state["step"])
-            state["step"] = step = state["step"] + 1
-            if step % args.log_every == 0 or step == args.offline_steps:
-                guard.check("offline", step)
-                logger.scalars(losses, step)
-                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
-                last_log = step
-            if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
-                logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
-            if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
-                save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
-            if step % args.checkpoint_every == 0 and step < args.offline_steps:
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "offline", step)
-        save("offline.pt")
-        state.update(phase="online", step=0, episode=0)
-        save("checkpoint.pt")
-
-    # online phase: warm-up with the frozen pretrained policy, then UTD updates from the online buffer only
-    set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
-    critic_shift, diagnostics = critic_shift_and_diagnostics(args, agent, run_dir, state, act_dim, device)
-
-    obs = env.reset(seed=episode_seed(args, state["episode"]))
-    last_log, updates_since_log, next_action = state["step"], 0, None
-    while state["step"] < args.online_steps:
-        step = state["step"]
-        if step % args.eval_every == 0:
-            logger.eval("online", step, *evaluations(args, agent.actor, eval_env, "online", step, device))
-        if diagnostics:
-            diagnostics.snapshot(agent, step)
-        action = policy_action(agent.actor, obs, device) if next_action is None else next_action
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        # time-limit ends are not terminal: they are bootstrapped
-        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
-        obs = next_obs
-        state["step"] = step = step + 1
-        # --act-before-update: the next action before this step's update, so that on a GPU the env step overlaps it
-        next_action = (policy_action(agent.actor, obs, device) if args.act_before_update and step < args.online_steps
-                       and not (terminated or truncated) else None)
-        # one batch of utd minibatches; none before the online buffer holds it (WSRL's finetune.py), from a zero
-        # warm-up too
-        if step > args.warmup_steps and online_buffer.size >= args.batch_size * args.utd:
-            batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * args.utd, args.offline_ratio)
-            losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
-            guard.update(losses, "online", step)
-            updates_since_log += args.utd
-        if step % args.log_every == 0:
-            guard.check("online", step)
-            if updates_since_log:  # the last update's losses, and the diagnostics
-                logger.scalars({**losses, **(diagnostics.log(agent, step) if diagnostics else {})}, step)
-            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
-                            args.utd * (args.online_steps - max(step, args.warmup_steps)))
-            last_log, updates_since_log = step, 0
-        if terminated or truncated:
-            state["episode"] += 1
-            if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
-                state["checkpointed"] = step
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "online", step)
-            obs = env.reset(seed=episode_seed(args, state["episode"]))
-    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
-    save("final.pt")
-    state["finished"] = True
-    save("checkpoint.pt")
-    for opened in (logger, env, eval_env, stop):
-        opened.close()
-    return run_dir
 
 
 if __name__ == "__main__":

@@ -671,9 +671,141 @@ def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | dat
         refuse(f"--maze-start / --maze-goal: {e}")
 
 
-# ---- checkpoints and logging ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
-# Flag checks and --resume: run by main before anything loads (Args and the presets are at the top).
+# ---- main ----
+# The method's loop, top to bottom: its lines that differ from cql.py's are the method.
+def main(args: Args) -> Path:
+    check_flags(args)  # a bad flag is refused before anything loads
+    device = torch_device(args)
+    run_dir = check_run_dir(args)  # one that cannot be written, or holds another run, is refused now too
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    # task and data (an --load-offline checkpoint is read first: a wrong file is refused before the dataset loads)
+    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM) if args.load_offline else None
+    offline = load_offline_data(args)
+    env, eval_env = make_envs(args, offline.layout)
+    obs_dim, act_dim = env.observation_dim, env.action_dim
+    offline_buffer = ReplayBuffer.from_offline(offline, device)
+    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "
+          f"device {device}, run dir {run_dir}", flush=True)
+
+    # agent, and the run's state: new, from --load-offline, or where --resume left off
+    agent = make_agent(args, obs_dim, act_dim, device)
+    update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
+    # online at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
+    online_update = update if args.utd == 1 else (
+        torch.compile(high_utd_update_step, mode=args.compile_mode) if args.compile else high_utd_update_step)
+    # the pre-sample stage: critic steps alone, actor and temperature frozen
+    presample_update = torch.compile(critic_step, mode=args.compile_mode) if args.compile else critic_step
+    online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
+    expected = architecture(args, obs_dim, act_dim)
+    state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
+    if state is None:
+        return run_dir
+    logger = Logger(args, run_dir, state)
+    guard = FiniteGuard(run_dir, state["phase"], state["step"])
+    stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
+
+    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
+        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
+        save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
+
+    # offline phase: CQL on the dataset
+    if state["phase"] == "offline":
+        last_log = state["step"]
+        while state["step"] < args.offline_steps:
+            losses = update(agent, offline_buffer.sample(args.batch_size), args.alpha_off, args)
+            guard.update(losses, "offline", state["step"])
+            state["step"] = step = state["step"] + 1
+            if step % args.log_every == 0 or step == args.offline_steps:
+                guard.check("offline", step)
+                logger.scalars(losses, step)
+                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
+                last_log = step
+            if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
+                logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
+            if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
+                save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
+            if step % args.checkpoint_every == 0 and step < args.offline_steps:
+                save("checkpoint.pt")
+            stop.at_safe_point(save, run_dir, "offline", step)
+        save("offline.pt")
+        state.update(phase="online", step=0, episode=0)
+        save("checkpoint.pt")
+
+    # online phase: a new critic (once: a resumed run has it already), the pre-sample stage, then plain SAC
+    if not state.get("critic_reset"):
+        agent = keep_only_the_actor(agent, args, obs_dim, act_dim, device)
+        state["critic_reset"] = True
+    set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
+    critic_shift, diagnostics = critic_shift_and_diagnostics(args, agent, run_dir, state, act_dim, device)
+
+    def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
+        if step < args.presample_steps:
+            return explore_action(agent.actor, obs, args.epsilon, device)
+        return policy_action(agent.actor, obs, device)
+
+    obs = env.reset(seed=episode_seed(args, state["episode"]))
+    last_log, updates_since_log, next_action = state["step"], 0, None
+    while state["step"] < args.online_steps:
+        step = state["step"]
+        if step % args.eval_every == 0:
+            logger.eval("online", step, *evaluations(args, agent.actor, eval_env, "online", step, device))
+        if diagnostics:
+            diagnostics.snapshot(agent, step)
+        presampling = step < args.presample_steps
+        action = behaviour_action(step, obs) if next_action is None else next_action
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        # time-limit ends are not terminal: they are bootstrapped
+        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
+        obs = next_obs
+        state["step"] = step = step + 1
+        # --act-before-update: the next action before this step's update, so that on a GPU the env step overlaps it
+        next_action = (behaviour_action(step, obs) if args.act_before_update and step < args.online_steps
+                       and not (terminated or truncated) else None)
+        utd = args.presample_utd if presampling else args.utd
+        # no update before the buffer holds a batch, as the other files
+        if presampling and online_buffer.size >= args.batch_size:  # the new critic alone, on batches of their own
+            for _ in range(utd):
+                batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
+                losses = diagnosed(diagnostics, presample_update, agent, batch, args.alpha_on, args, critic_shift)
+                guard.update(losses, "online", step)
+            updates_since_log += utd
+        elif not presampling and online_buffer.size >= args.batch_size * utd:  # SAC, one batch of utd minibatches
+            batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * utd, args.offline_ratio)
+            losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
+            guard.update(losses, "online", step)
+            updates_since_log += utd
+        if step % args.log_every == 0:
+            guard.check("online", step)
+            if updates_since_log:  # the last update's losses, and the diagnostics
+                logger.scalars({**losses, **(diagnostics.log(agent, step) if diagnostics else {})}, step)
+            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
+                            args.presample_utd * max(args.presample_steps - step, 0)
+                            + args.utd * (args.online_steps - max(step, args.presample_steps)))
+            last_log, updates_since_log = step, 0
+        if terminated or truncated:
+            state["episode"] += 1
+            if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
+                state["checkpointed"] = step
+                save("checkpoint.pt")
+            stop.at_safe_point(save, run_dir, "online", step)
+            obs = env.reset(seed=episode_seed(args, state["episode"]))
+    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
+    save("final.pt")
+    state["finished"] = True
+    save("checkpoint.pt")
+    for opened in (logger, env, eval_env, stop):
+        opened.close()
+    return run_dir
+
+
+
+# ---- run bookkeeping ----
+# Not the method: nothing below is read to follow it, and it is the same, byte for byte, in every file that has it,
+# except what algos/README.md lists as a file's own. What main calls to check the flags, start or resume the run, save
+# and stop safely: refusals, --resume, the run directory and its lock, signals, atomic writes, checkpoints, the
+# finite guard, the diagnostics and the logger (Python looks names up when main runs, so main may call them here).
 DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
     "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
@@ -1419,135 +1551,6 @@ class Logger:
         self.writer.close()
         if self.wandb:
             self.wandb.finish()
-
-
-# ---- main ----
-# The method's loop, top to bottom: its lines that differ from cql.py's are the method.
-def main(args: Args) -> Path:
-    check_flags(args)  # a bad flag is refused before anything loads
-    device = torch_device(args)
-    run_dir = check_run_dir(args)  # one that cannot be written, or holds another run, is refused now too
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
-
-    # task and data (an --load-offline checkpoint is read first: a wrong file is refused before the dataset loads)
-    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM) if args.load_offline else None
-    offline = load_offline_data(args)
-    env, eval_env = make_envs(args, offline.layout)
-    obs_dim, act_dim = env.observation_dim, env.action_dim
-    offline_buffer = ReplayBuffer.from_offline(offline, device)
-    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "
-          f"device {device}, run dir {run_dir}", flush=True)
-
-    # agent, and the run's state: new, from --load-offline, or where --resume left off
-    agent = make_agent(args, obs_dim, act_dim, device)
-    update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
-    # online at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
-    online_update = update if args.utd == 1 else (
-        torch.compile(high_utd_update_step, mode=args.compile_mode) if args.compile else high_utd_update_step)
-    # the pre-sample stage: critic steps alone, actor and temperature frozen
-    presample_update = torch.compile(critic_step, mode=args.compile_mode) if args.compile else critic_step
-    online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
-    expected = architecture(args, obs_dim, act_dim)
-    state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
-    if state is None:
-        return run_dir
-    logger = Logger(args, run_dir, state)
-    guard = FiniteGuard(run_dir, state["phase"], state["step"])
-    stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
-
-    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
-        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
-        save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
-
-    # offline phase: CQL on the dataset
-    if state["phase"] == "offline":
-        last_log = state["step"]
-        while state["step"] < args.offline_steps:
-            losses = update(agent, offline_buffer.sample(args.batch_size), args.alpha_off, args)
-            guard.update(losses, "offline", state["step"])
-            state["step"] = step = state["step"] + 1
-            if step % args.log_every == 0 or step == args.offline_steps:
-                guard.check("offline", step)
-                logger.scalars(losses, step)
-                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
-                last_log = step
-            if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
-                logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
-            if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
-                save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
-            if step % args.checkpoint_every == 0 and step < args.offline_steps:
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "offline", step)
-        save("offline.pt")
-        state.update(phase="online", step=0, episode=0)
-        save("checkpoint.pt")
-
-    # online phase: a new critic (once: a resumed run has it already), the pre-sample stage, then plain SAC
-    if not state.get("critic_reset"):
-        agent = keep_only_the_actor(agent, args, obs_dim, act_dim, device)
-        state["critic_reset"] = True
-    set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
-    critic_shift, diagnostics = critic_shift_and_diagnostics(args, agent, run_dir, state, act_dim, device)
-
-    def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
-        if step < args.presample_steps:
-            return explore_action(agent.actor, obs, args.epsilon, device)
-        return policy_action(agent.actor, obs, device)
-
-    obs = env.reset(seed=episode_seed(args, state["episode"]))
-    last_log, updates_since_log, next_action = state["step"], 0, None
-    while state["step"] < args.online_steps:
-        step = state["step"]
-        if step % args.eval_every == 0:
-            logger.eval("online", step, *evaluations(args, agent.actor, eval_env, "online", step, device))
-        if diagnostics:
-            diagnostics.snapshot(agent, step)
-        presampling = step < args.presample_steps
-        action = behaviour_action(step, obs) if next_action is None else next_action
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        # time-limit ends are not terminal: they are bootstrapped
-        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
-        obs = next_obs
-        state["step"] = step = step + 1
-        # --act-before-update: the next action before this step's update, so that on a GPU the env step overlaps it
-        next_action = (behaviour_action(step, obs) if args.act_before_update and step < args.online_steps
-                       and not (terminated or truncated) else None)
-        utd = args.presample_utd if presampling else args.utd
-        # no update before the buffer holds a batch, as the other files
-        if presampling and online_buffer.size >= args.batch_size:  # the new critic alone, on batches of their own
-            for _ in range(utd):
-                batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
-                losses = diagnosed(diagnostics, presample_update, agent, batch, args.alpha_on, args, critic_shift)
-                guard.update(losses, "online", step)
-            updates_since_log += utd
-        elif not presampling and online_buffer.size >= args.batch_size * utd:  # SAC, one batch of utd minibatches
-            batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * utd, args.offline_ratio)
-            losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
-            guard.update(losses, "online", step)
-            updates_since_log += utd
-        if step % args.log_every == 0:
-            guard.check("online", step)
-            if updates_since_log:  # the last update's losses, and the diagnostics
-                logger.scalars({**losses, **(diagnostics.log(agent, step) if diagnostics else {})}, step)
-            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
-                            args.presample_utd * max(args.presample_steps - step, 0)
-                            + args.utd * (args.online_steps - max(step, args.presample_steps)))
-            last_log, updates_since_log = step, 0
-        if terminated or truncated:
-            state["episode"] += 1
-            if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
-                state["checkpointed"] = step
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "online", step)
-            obs = env.reset(seed=episode_seed(args, state["episode"]))
-    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
-    save("final.pt")
-    state["finished"] = True
-    save("checkpoint.pt")
-    for opened in (logger, env, eval_env, stop):
-        opened.close()
-    return run_dir
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from test_data import write_minari_for
 ALGOS = ROOT / "algos"
 
 
-BANNERS = ["config", "networks", "algorithm", "replay and evaluation", "checkpoints and logging", "main"]
+BANNERS = ["config", "networks", "algorithm", "replay and evaluation", "main", "run bookkeeping"]  # style.md's order
 # The file each algorithm file copies (the README's table): what diff against it shows is the method.
 BASE = {"anchor": "cql", "calql": "cql", "wsrl": "calql", "porl": "cql", "sac": "cql", "iql": "cql"}
 # The top-level definitions a file owns, which may differ from its base file's; every other definition it shares
