@@ -703,6 +703,8 @@ def main(args: Args) -> Path:
                 logger.scalars(losses, step)
                 logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
                 last_log = step
+            else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
+                logger.tick("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
                 logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
@@ -756,6 +758,9 @@ def main(args: Args) -> Path:
             logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
                             args.utd * (args.online_steps - max(step, args.warmup_steps)))
             last_log, updates_since_log = step, 0
+        else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
+            logger.tick("online", step, args.online_steps, updates_since_log, step - last_log,
+                        args.utd * (args.online_steps - max(step, args.warmup_steps)))
         if terminated or truncated:
             state["episode"] += 1
             if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
@@ -1435,7 +1440,11 @@ def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch
 
 
 class Logger:
-    """TensorBoard (and W&B with --track), evals.csv and a progress line with throughput and ETA."""
+    """TensorBoard (and W&B with --track), evals.csv and a progress line with throughput and ETA: every --log-every
+    steps, and in between on stdout alone when those are far apart in seconds (the first line at most 15 s after the
+    start, then one at least every 30 s), so that a slow run is told from a hung one."""
+
+    FIRST_LINE_S, LINE_EVERY_S = 15.0, 30.0
 
     def __init__(self, args: Args, run_dir: Path, state: dict):
         from torch.utils.tensorboard import SummaryWriter
@@ -1459,7 +1468,8 @@ class Logger:
         self.eval_rows = state["eval_rows"]
         self._write_evals()
         self.last_success = float("nan")
-        self.clock = self.started = time.time()
+        self.clock = self.log_clock = self.started = time.time()  # of the last line, and of the last --log-every one
+        self.line_counts, self.lines = (0, 0), 0  # (updates, env steps) since the --log-every line at the last line
         self.trained_before = state.get("train_time", 0.0)  # by the processes before this one (--resume)
         self.env_step_cost: float | None = None  # seconds per env step (evaluations included), measured
         self.update_cost: float | None = None  # seconds per gradient step, measured
@@ -1494,21 +1504,34 @@ class Logger:
         fixed = f" success {success:.2f}  return {ret:.1f}" if "return" in played else ""
         print(f"[{phase} {step}] eval{fixed}{fresh}", flush=True)
 
-    def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int,
-                 updates_left: int) -> float | None:
-        """updates / env_steps: counts since the last line; updates_left: gradient steps still to run. Returns the ETA
-        (s; None until an update is timed): env steps left x their measured cost + updates_left x theirs, each cost
-        from an interval of that kind alone (warm-up: env steps; offline: updates) or net of the other."""
-        check_free_space(self.run_dir)
+    def tick(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int) -> None:
+        """Between --log-every lines (the same arguments): the progress line, on stdout only, once LINE_EVERY_S have
+        passed since the last line (FIRST_LINE_S before the first)."""
+        if time.time() - self.clock >= (self.LINE_EVERY_S if self.lines else self.FIRST_LINE_S):
+            self.progress(phase, step, total, updates, env_steps, updates_left, logged=False)
+
+    def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int,
+                 logged: bool = True) -> float | None:
+        """updates / env_steps: counts since the last --log-every line; updates_left: gradient steps still to run.
+        Prints the rates since the last line and returns the ETA (s; None until an update is timed): env steps left x
+        their measured cost + updates_left x theirs, each cost from an interval of that kind alone (warm-up: env
+        steps; offline: updates) or net of the other. logged: a --log-every line, whose rates over its whole interval
+        are also TensorBoard scalars (tick's lines in between are stdout only)."""
         now = time.time()
-        elapsed = max(now - self.clock, 1e-9)
-        self.clock = now
-        if env_steps and not updates:
-            self.env_step_cost = elapsed / env_steps
-        elif updates:
-            self.update_cost = max(elapsed - env_steps * (self.env_step_cost or 0.0), 0.0) / updates
-        updates_per_s, env_steps_per_s = updates / elapsed, env_steps / elapsed
-        self.scalars({"charts/updates_per_s": updates_per_s, "charts/env_steps_per_s": env_steps_per_s}, step)
+        elapsed = max(now - self.clock, 1e-9)  # since the last line of either kind
+        new_updates, new_env_steps = updates - self.line_counts[0], env_steps - self.line_counts[1]
+        if new_env_steps and not new_updates:
+            self.env_step_cost = elapsed / new_env_steps
+        elif new_updates:
+            self.update_cost = max(elapsed - new_env_steps * (self.env_step_cost or 0.0), 0.0) / new_updates
+        if logged:
+            check_free_space(self.run_dir)
+            since_log = max(now - self.log_clock, 1e-9)
+            self.scalars({"charts/updates_per_s": updates / since_log, "charts/env_steps_per_s": env_steps / since_log},
+                         step)
+            self.log_clock = now
+        self.clock, self.line_counts, self.lines = now, (0, 0) if logged else (updates, env_steps), self.lines + 1
+        updates_per_s, env_steps_per_s = new_updates / elapsed, new_env_steps / elapsed
         env_steps_left = total - step if phase == "online" else 0
         eta = None
         if not updates_left or self.update_cost is not None:
