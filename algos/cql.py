@@ -854,10 +854,14 @@ def resolve_args(argv: list[str] | None = None) -> Args:
     if args.resume:  # an interrupted run continues with the settings it started with
         if not (Path(args.resume) / "config.json").exists():
             refuse(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
+        try:
+            json.loads((Path(args.resume) / "config.json").read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            refuse(f"--resume {args.resume}: its config.json is not valid JSON ({e})")
         config = run_config(Path(args.resume))
         if config is None:
-            refuse(f"--resume {args.resume}: its config.json is not one a run of algos/ wrote (not JSON, or without "
-                   f"the keys every run writes: {', '.join(RUN_KEYS)})")
+            refuse(f"--resume {args.resume}: its config.json is not one a run of algos/ wrote (without the keys every "
+                   f"run writes: {', '.join(RUN_KEYS)}, or another algo)")
         made_by = config.pop("algo")
         if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
             refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
