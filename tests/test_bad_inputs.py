@@ -22,6 +22,7 @@ import torch
 
 import data
 from conftest import HANG_S, ROOT, tiny_args
+from test_runs import no_dataset  # noqa: F401 (a fixture: the dataset must not load before a refusal)
 
 ALGOS = ROOT / "algos"
 sys.path.insert(0, str(ROOT / "plots"))
@@ -34,14 +35,6 @@ def refused(call, says):
     message = str(refusal.value)
     assert refusal.value.code == 2 and "\n" not in message and says in message, (refusal.value.code, message)
     return message
-
-
-@pytest.fixture
-def no_dataset(monkeypatch):
-    def load_dataset(*args, **kwargs):
-        raise AssertionError("the dataset was loaded before the refusal")
-
-    monkeypatch.setattr(data, "load_dataset", load_dataset)
 
 
 def snapshot(folder: Path) -> dict:
