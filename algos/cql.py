@@ -35,9 +35,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, NoReturn, Optional
 
-# Before torch loads OpenMP: idle OpenMP threads sleep instead of spin-waiting, so that runs side by side
-# do not slow each other down (36x measured on 2 cores; tests/README.md). A value the user set wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a run
+# alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by side must
+# not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy; sweep.py does
+# it, and sets PASSIVE where its runs would share cores). A value the user set wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -918,6 +920,13 @@ def torch_device(args: Args) -> torch.device:
     """--device (auto: cuda when there is one), with torch's CPU threads set from --threads."""
     # torch may count more threads than the cores this process can use
     torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
+    threads, cores = torch.get_num_threads(), os.cpu_count() or 1
+    if threads > 1 and os.environ.get("OMP_WAIT_POLICY", "").upper() == "ACTIVE":
+        busy = busy_cores()
+        if busy > cores - threads + 0.5:  # fewer free cores than this run's spinning threads
+            print(f"[{ALGO}] warning: other processes keep {busy:.1f} of the {cores} cores busy, and this run's "
+                  f"{threads} threads spin when idle (OMP_WAIT_POLICY=ACTIVE): runs sharing cores slow each other "
+                  "down 20x or more; give each --threads C/R, or set OMP_WAIT_POLICY=PASSIVE", flush=True)
     try:
         device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
     except RuntimeError:
@@ -929,6 +938,18 @@ def torch_device(args: Args) -> torch.device:
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         refuse(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s), numbered from 0")
     return device
+
+
+def busy_cores(seconds: float = 0.2) -> float:
+    """How many cores the machine's other processes keep busy, over a moment (Linux's /proc/stat; 0 elsewhere)."""
+    def jiffies() -> tuple[int, int]:  # (all, busy): user nice system idle iowait irq softirq steal
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+        return sum(fields), fields[0] + fields[1] + fields[2] + fields[5] + fields[6]
+    try:
+        before, _, after = jiffies(), time.sleep(seconds), jiffies()
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return (os.cpu_count() or 1) * (after[1] - before[1]) / max(after[0] - before[0], 1)
 
 
 class NonFiniteLoss(RuntimeError):

@@ -291,13 +291,16 @@ class RunJob(Checkpointable):
     """What a submitit job executes: the algorithm file in a subprocess, its output appended to RUN_DIR.log.
     Requeued after a timeout or preemption, it is called again and then resumes from the run's checkpoint."""
 
-    def __init__(self, job: Job, python: str, threads: int, sweep_pid: Optional[int] = None):
+    def __init__(self, job: Job, python: str, threads: int, sweep_pid: Optional[int] = None, share_cores=False):
         self.job, self.python, self.threads = job, python, threads
         self.sweep_pid = sweep_pid  # local: the sweep's pid; its run is stopped when the sweep is gone (even kill -9)
+        self.share_cores = share_cores  # local runs x threads exceed the cores: idle OpenMP threads must sleep
 
     def __call__(self) -> str:
         argv = self.job.argv(self.python, self.threads)
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads)}
+        if self.share_cores:  # spinning threads of runs on the same cores slow each other down up to 20x
+            env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         log = self.job.run_dir.parent / f"{self.job.run_dir.name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         pid_file = log.with_suffix(".pid")  # how a stopped local sweep finds the run to stop it too
@@ -376,6 +379,7 @@ def run_local(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
     todo = [j for j in jobs if not j.finished]
     done, failed, running = [], [], {}
     start, total = time.time(), len(todo)
+    share_cores = threads * a.max_parallel > (os.cpu_count() or 1)  # --threads above the cores' split
     # Ctrl-C, or a kill of this process, stops the runs too (a background shell ignores SIGINT unless reset)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
@@ -407,7 +411,7 @@ def run_local(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
                           "of a sweep that was killed?); stop it, then launch again", flush=True)
                 elif len(running) < a.max_parallel and (job.after is None or job.after.finished):
                     todo.remove(job)
-                    running[job] = executor.submit(RunJob(job, a.python, threads, os.getpid()))
+                    running[job] = executor.submit(RunJob(job, a.python, threads, os.getpid(), share_cores))
                     print(f"[sweep {time.time() - start:7.0f}s] started {job.name} ({total - len(todo)}/{total}) "
                           f"-> {job.run_dir}", flush=True)
             if todo or running:

@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the algorithm files set it, before torch loads OpenMP
+os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")  # as the algorithm files set it, before torch loads OpenMP
 
 import torch  # noqa: E402
 

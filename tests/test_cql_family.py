@@ -202,19 +202,35 @@ def test_a_refused_start_leaves_no_run_directory(pointmaze_data, tmp_path, algo,
 
 
 @pytest.mark.parametrize("algo", ALGO_FILES)
-def test_openmp_threads_sleep_when_idle_unless_the_user_says_otherwise(algo):
-    """Spin-waiting OpenMP threads made two runs side by side 36x slower: each file sets OMP_WAIT_POLICY
-    before torch loads OpenMP, and leaves a value the user set alone."""
+def test_openmp_threads_spin_when_idle_unless_the_user_says_otherwise(algo, capsys, monkeypatch):
+    """A run alone on its cores keeps its idle OpenMP threads spinning (sleeping ones cost 1.3-3x): each file sets
+    OMP_WAIT_POLICY=ACTIVE before torch loads OpenMP, leaves a value the user set alone, and warns a run of more
+    than one thread when other processes keep the cores busy (spinning runs on shared cores: up to 20x slower)."""
     probe = (f"import sys; sys.path.insert(0, {str(ALGOS)!r}); import {algo}, os; "
              "print(os.environ['OMP_WAIT_POLICY'])")
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=HANG_S)
-    assert out.stdout.strip() == "PASSIVE", out.stderr
-    out = subprocess.run([sys.executable, "-c", probe], env={**env, "OMP_WAIT_POLICY": "ACTIVE"}, capture_output=True,
-                         text=True, timeout=HANG_S)
     assert out.stdout.strip() == "ACTIVE", out.stderr
+    out = subprocess.run([sys.executable, "-c", probe], env={**env, "OMP_WAIT_POLICY": "PASSIVE"}, capture_output=True,
+                         text=True, timeout=HANG_S)
+    assert out.stdout.strip() == "PASSIVE", out.stderr
     text = (ALGOS / f"{algo}.py").read_text()
-    assert text.index('os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")') < text.index("import torch")
+    assert text.index('os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")') < text.index("import torch")
+    module = importlib.import_module(algo)
+    threads, busy_cores = torch.get_num_threads(), module.busy_cores
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    try:
+        for busy, warned in ((1.0, False), (2.6, True)):  # 2 threads: 2 free cores are needed
+            monkeypatch.setattr(module, "busy_cores", lambda: busy)
+            module.torch_device(dataclasses.replace(module.preset("pointmaze-umaze"), threads=2, device="cpu"))
+            assert ("warning: other processes keep 2.6 of the 4 cores busy" in capsys.readouterr().out) == warned
+        monkeypatch.setattr(module, "busy_cores", lambda: 3.0)  # one thread has no idle workers to spin
+        module.torch_device(dataclasses.replace(module.preset("pointmaze-umaze"), threads=1, device="cpu"))
+        assert "warning" not in capsys.readouterr().out
+    finally:
+        torch.set_num_threads(threads)
+    assert 0 <= busy_cores(0.05) <= 4.5  # Linux's /proc/stat, read (os.cpu_count: 4 here)
 
 
 # ---- ANCHOR ----

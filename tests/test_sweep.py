@@ -262,3 +262,30 @@ def test_a_sweep_killed_with_sigkill_leaves_no_run_behind(pointmaze_data, tmp_pa
     assert "SIGTERM: stopped at online step" in log and not (run_dir / "final.pt").exists(), log[-2000:]
     out = launch(grid, timeout=HANG_S)
     assert out.returncode == 0 and (run_dir / "final.pt").exists(), out.stdout
+
+
+@pytest.mark.parametrize("share_cores, expected", [(False, None), (True, "PASSIVE")])
+def test_local_runs_that_share_cores_get_sleeping_openmp_threads(tmp_path, monkeypatch, share_cores, expected):
+    """Spinning OpenMP threads (the files' ACTIVE default) of runs on the same cores slow each other down up to 20x:
+    a local sweep whose runs x --threads exceed the cores starts them with OMP_WAIT_POLICY=PASSIVE (a value the user
+    set wins); runs that have their cores keep ACTIVE's speed."""
+    job = sweep.load_grid(write_grid(tmp_path))[0]
+    seen = {}
+
+    class Done:
+        pid = 1
+
+        def wait(self, timeout=None):
+            return 0
+
+    def popen(argv, env, **kw):
+        seen.update(env)
+        return Done()
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    monkeypatch.setattr(sweep.subprocess, "Popen", popen)
+    sweep.RunJob(job, sys.executable, 2, share_cores=share_cores)()
+    assert seen["OMP_NUM_THREADS"] == "2" and seen.get("OMP_WAIT_POLICY") == expected
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    sweep.RunJob(job, sys.executable, 2, share_cores=share_cores)()
+    assert seen["OMP_WAIT_POLICY"] == "ACTIVE"
