@@ -4,6 +4,7 @@
   python tests/benchmark_update.py --algo anchor --modes eager,default,reduce-overhead --device cuda
   python tests/benchmark_update.py --only corl --compile                        # eager and compiled
   python tests/benchmark_update.py --project       # projected wall time of each domain's full online phase
+  python tests/benchmark_update.py --project --only kitchen --modes eager,default,reduce-overhead --device cuda
   python tests/benchmark_update.py --eval kitchen-mixed --episodes 6 --eval-envs 2   # evaluation, 1 vs N workers
   python tests/benchmark_update.py --acting kitchen-mixed --device cuda   # online step with --act-before-update or not
   python tests/benchmark_update.py --layernorm --only corl,kitchen   # the update with LayerNorm / without, in turn
@@ -241,38 +242,39 @@ PROJECT_TASKS = {"pointmaze": "pointmaze-medium", "antmaze": "antmaze-large-dive
                  "adroit": "pen-binary"}
 
 
-def project(module, device, seconds: float, mode: str, eval_envs: int) -> None:
-    """Per domain: env steps x env-step cost + updates x update cost + evaluations x episodes x horizon x
+def project(module, device, seconds: float, modes: list[str], eval_envs: int, domains: list[str]) -> None:
+    """Per domain and mode: env steps x env-step cost + updates x update cost + evaluations x episodes x horizon x
     env-step cost / eval_envs, at the algorithm file's preset for that domain's task."""
     import data
 
-    print(f"projected online phase of {module.ALGO}.py at each domain's preset on {device}"
-          f"{'' if mode == 'eager' else f' (compiled, {mode})'}, evaluation on {eval_envs} worker(s); evaluation episodes "
-          "counted at full length (an upper bound)")
-    print(f"{'task':24s} {'env step':>9s} {'update':>9s} {'online steps':>13s} {'updates':>9s} {'eval steps':>11s}"
-          f" {'env':>7s} {'updates':>8s} {'eval':>7s} {'total':>8s}")
-    for domain, task_name in PROJECT_TASKS.items():
+    print(f"projected online phase of {module.ALGO}.py at each domain's preset on {device}, evaluation on "
+          f"{eval_envs} worker(s); evaluation episodes counted at full length (an upper bound)")
+    print(f"{'task':24s} {'mode':>15s} {'env step':>9s} {'update':>9s} {'updates/s':>9s} {'online steps':>13s} "
+          f"{'updates':>9s} {'eval steps':>11s} {'env':>7s} {'updates':>8s} {'eval':>7s} {'total':>8s}")
+    for domain in domains:
+        task_name = PROJECT_TASKS[domain]
         args = module.preset(task_name)
         task = data.get_task(task_name)
         obs_dim = data.observation_dim(task, "minari")
         step_s = env_step_seconds(task_name)
-        update_s = benchmark(module, dataclasses.replace(args), obs_dim, task.action_dim, device, seconds, mode,
-                             task_name, quiet=True)
-        warmup = getattr(args, "warmup_steps", 0)
-        updates = args.utd * max(args.online_steps - warmup, 0)
-        evaluations = args.online_steps // args.eval_every + 1
-        eval_steps = evaluations * args.eval_episodes * task.horizon
-        env_h, update_h = args.online_steps * step_s / 3600, updates * update_s / 3600
-        eval_h = eval_steps * step_s / max(1, min(eval_envs, args.eval_episodes)) / 3600
-        print(f"{task_name:24s} {step_s * 1e3:7.2f}ms {update_s * 1e3:7.1f}ms {args.online_steps:13,d} {updates:9,d} "
-              f"{eval_steps:11,d} {env_h:6.2f}h {update_h:7.2f}h {eval_h:6.2f}h {env_h + update_h + eval_h:7.2f}h",
-              flush=True)
-        if env_h + update_h + eval_h > 24 and updates:  # the thesis's sizes (adroit: 10 critics of 3x512) on a CPU
-            budget_s = 24 * 3600 - (env_h + eval_h) * 3600  # what a one-day run leaves the updates
-            need = (f"an update in {budget_s / updates * 1e3:.1f} ms ({updates / budget_s:.0f} updates/s)"
-                    if budget_s > 0 else "faster env steps than these")
-            print(f"  {task_name}: {(env_h + update_h + eval_h) / 24:.1f} days here, out of reach; a one-day run needs "
-                  f"{need}: a GPU's job (tests/gpu_check.sh measures its rate)", flush=True)
+        for mode in modes:
+            update_s = benchmark(module, dataclasses.replace(args), obs_dim, task.action_dim, device, seconds, mode,
+                                 task_name, quiet=True)
+            warmup = getattr(args, "warmup_steps", 0)
+            updates = args.utd * max(args.online_steps - warmup, 0)
+            evaluations = args.online_steps // args.eval_every + 1
+            eval_steps = evaluations * args.eval_episodes * task.horizon
+            env_h, update_h = args.online_steps * step_s / 3600, updates * update_s / 3600
+            eval_h = eval_steps * step_s / max(1, min(eval_envs, args.eval_episodes)) / 3600
+            print(f"{task_name:24s} {mode:>15s} {step_s * 1e3:7.2f}ms {update_s * 1e3:7.1f}ms {1 / update_s:9.1f} "
+                  f"{args.online_steps:13,d} {updates:9,d} {eval_steps:11,d} {env_h:6.2f}h {update_h:7.2f}h "
+                  f"{eval_h:6.2f}h {env_h + update_h + eval_h:7.2f}h", flush=True)
+            if env_h + update_h + eval_h > 24 and updates:  # the thesis's sizes (adroit: 10 critics of 3x512) on a CPU
+                budget_s = 24 * 3600 - (env_h + eval_h) * 3600  # what a one-day run leaves the updates
+                need = (f"an update in {budget_s / updates * 1e3:.1f} ms ({updates / budget_s:.0f} updates/s)"
+                        if budget_s > 0 else "faster env steps than these")
+                print(f"  {task_name}: {(env_h + update_h + eval_h) / 24:.1f} days here, out of reach; a one-day run "
+                      f"needs {need}: a GPU's job (tests/gpu_check.sh measures its rate)", flush=True)
 
 
 ROUNDS = 3
@@ -286,8 +288,10 @@ def main() -> None:
     p.add_argument("--modes", default="eager",
                    help="comma-separated: eager and torch.compile modes (default, reduce-overhead, max-autotune)")
     p.add_argument("--compile", action="store_true", help="shorthand for --modes eager,default")
-    p.add_argument("--only", default=None, help="comma-separated configs: kitchen, antmaze, corl, pointmaze, pen, pen10")
-    p.add_argument("--project", action="store_true", help="project each domain's full online phase instead")
+    p.add_argument("--only", default=None, help="comma-separated configs: kitchen, antmaze, corl, pointmaze, pen, pen10 "
+                   "(with --project: domains, pointmaze, antmaze, kitchen, adroit)")
+    p.add_argument("--project", action="store_true",
+                   help="project each domain's full online phase instead (in each of --modes)")
     p.add_argument("--eval-envs", type=int, default=1, help="with --project or --eval: evaluation workers")
     p.add_argument("--eval", default=None, metavar="TASK", help="time one evaluation on TASK instead")
     p.add_argument("--episodes", type=int, default=20, help="with --eval: episodes")
@@ -308,8 +312,12 @@ def main() -> None:
     if a.acting:
         time_acting(module, a.acting, device, a.steps, modes[-1])
         return
-    if a.project:
-        project(module, device, a.seconds, modes[-1], a.eval_envs)
+    if a.project:  # --only names domains here
+        domains = a.only.split(",") if a.only else list(PROJECT_TASKS)
+        if set(domains) - set(PROJECT_TASKS):
+            p.error(f"--project --only: unknown domain(s) {sorted(set(domains) - set(PROJECT_TASKS))}: choose from "
+                    f"{', '.join(PROJECT_TASKS)}")
+        project(module, device, a.seconds, modes, a.eval_envs, domains)
         return
     print(f"{a.algo}.py update step on {device} ({torch.get_num_threads()} threads, OMP_WAIT_POLICY "
           f"{os.environ['OMP_WAIT_POLICY']}, torch {torch.__version__})")

@@ -169,8 +169,14 @@ def test_the_prepared_gpu_check_runs_every_part_at_toy_sizes(tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHON": sys.executable}
     done = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(out), "--smoke"], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=HANG_S)
+                          capture_output=True, text=True, timeout=HANG_S)  # the default: the paper part alone
     log = (out / "gpu_check.txt").read_text()
+    assert done.returncode == 0 and "(exit" not in log, log[-3000:]
+    assert log.count("## ") == 1 and "projected online phase of cql.py" in log and "pointmaze-medium" in log
+    parts = ["acting", "pointmaze-run", "cql-updates", "anchor-updates", "graph-run"]
+    done = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(out), "--smoke", *parts], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=HANG_S)
+    log = (out / "gpu_check.txt").read_text().split("parts: acting", 1)[1]
     assert done.returncode == 0 and "(exit" not in log, log[-3000:]
     titles = [line for line in log.splitlines() if line.startswith("## ")]
     assert len(titles) == 6, titles  # five parts, the first PointMaze one in two steps (dataset, run)
