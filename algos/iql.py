@@ -34,10 +34,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, NoReturn, Optional
 
-# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a run
-# alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by side must
-# not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy; sweep.py does
-# it, and sets PASSIVE where its runs would share cores). A value the user set wins.
+# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a
+# run alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by
+# side must not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy;
+# sweep.py does it, and sets PASSIVE where its runs would share cores). A value the user set wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")
 
 import numpy as np  # noqa: E402
@@ -67,36 +67,37 @@ class Args:
     # GENERAL
     env: str = "pointmaze-umaze"  # task name; `python algos/data.py` lists the 12 tasks
     seed: NonNegInt = 0  # seed of torch, the batches and the env resets
-    dataset: Optional[str] = None  # Minari id, D4RL .hdf5 or AWAC .npy paths (comma-separated); default the task's
-    run_dir: Optional[str] = None  # where the run writes its files; default runs/{env}__{algo}__s{seed}__{time}
+    dataset: Optional[str] = None  # Minari id, D4RL .hdf5 or AWAC .npy paths (a,b); default the task's
+    run_dir: Optional[str] = None  # where the run writes; default runs/{env}__{algo}__s{seed}__{time}
     resume: Optional[str] = None
-    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only --online-steps
-    (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project may differ from it"""
-    overwrite: bool = False  # with --run-dir: replace a run's files (else a --run-dir that holds files is refused)
+    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only
+    --online-steps (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project
+    may differ from it"""
+    overwrite: bool = False  # with --run-dir: replace a run's files (a --run-dir holding files is refused)
     load_offline: Optional[str] = None  # an offline.pt to start from: skips the offline phase
     device: str = "auto"  # torch device; auto picks cuda when available
     compile: bool = False  # torch.compile the update step
-    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"  # reduce-overhead: a CUDA graph
-    act_before_update: bool = False  # online: act before the update, so that on a GPU the env step overlaps it
-    threads: NonNegInt = 0  # CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"  # reduce-overhead: graphs
+    act_before_update: bool = False  # online: act before the update (on a GPU the env step overlaps it)
+    threads: NonNegInt = 0  # torch's CPU threads (0: one per core); N runs on C cores side by side: C / N
     track: bool = False  # also log to Weights & Biases (needs `pip install wandb`)
     wandb_project: str = "anchor-o2o"  # W&B project, with --track
-    maze_start: Optional[tuple[NonNegInt, NonNegInt]] = None  # maze start cell (row, column); default the task's
-    maze_goal: Optional[tuple[NonNegInt, NonNegInt]] = None  # (row, column) of the maze's goal cell; default the task's
+    maze_start: Optional[tuple[NonNegInt, NonNegInt]] = None  # start cell (row, column); default the task's
+    maze_goal: Optional[tuple[NonNegInt, NonNegInt]] = None  # goal cell (row, column); default the task's
     # TRAINING
-    offline_steps: NonNegInt = 10_000  # offline gradient steps (0: none, online starts from the initialisation)
+    offline_steps: NonNegInt = 10_000  # offline gradient steps (0: none, online starts from initial weights)
     online_steps: NonNegInt = 15_000  # online env steps (the warm-up included; 0: the offline phase only)
     batch_size: PosInt = 256  # transitions per gradient step
     utd: PosInt = 1  # gradient steps per online env step (update-to-data ratio)
     warmup_steps: NonNegInt = 0
-    """online steps collected by the frozen pretrained policy before the first online update, which comes once the
-    buffer holds a batch (per method as WSRL's launchers: CQL, Cal-QL, IQL 0; ANCHOR and WSRL 5,000, Table C.1)"""
+    """online steps collected by the frozen pretrained policy before the first online update, which comes once
+    the buffer holds a batch (per method as WSRL's launchers: CQL, Cal-QL, IQL 0; ANCHOR, WSRL 5,000; C.1)"""
     gamma: Unit = 0.99  # discount
     tau: Annotated[float, "in (0, 1]"] = 0.005  # target network soft-update rate
     actor_lr: Positive = 1e-4  # actor Adam learning rate
     critic_lr: Positive = 3e-4  # critic Adam learning rate
-    online_actor_lr: Optional[Positive] = None  # actor learning rate online (default --actor-lr; thesis Fig. 3.3)
-    online_critic_lr: Optional[Positive] = None  # critic learning rate online (default --critic-lr; thesis Fig. 3.3)
+    online_actor_lr: Optional[Positive] = None  # actor learning rate online (default --actor-lr; Fig. 3.3)
+    online_critic_lr: Optional[Positive] = None  # critic learning rate online (default --critic-lr; Fig. 3.3)
     temperature_lr: Positive = 1e-4  # entropy temperature Adam learning rate
     init_temperature: Positive = 1.0  # initial entropy temperature (target entropy is -|A|)
     # NETWORK
@@ -106,63 +107,65 @@ class Args:
     critic_layernorm: bool = True  # LayerNorm in the critic's hidden layers (thesis Fig. 3.3: without)
     actor_layernorm: bool = True  # LayerNorm in the actor's hidden layers (thesis Fig. 3.3: without)
     std_parameterization: Literal["exp", "uniform"] = "exp"
-    """policy std: exp, a state-dependent log-std head; uniform, one learned log-std per action dimension (WSRL:
-    antmaze and IQL uniform, adroit and kitchen exp); either way clipped to [1e-5, 10] as WSRL's"""
+    """policy std: exp, a state-dependent log-std head; uniform, one learned log-std per action dimension
+    (WSRL: antmaze and IQL uniform, adroit and kitchen exp); either way clipped to [1e-5, 10] as WSRL's"""
     kernel_scale_final: Optional[Positive] = None
-    """initial gain of the last hidden layer of actor and critics: orthogonal, zero bias (WSRL's kernel_scale_final:
-    1e-2 on antmaze and adroit, unset on kitchen); None: PyTorch's default initialisation"""
+    """initial gain of the last hidden layer of actor and critics: orthogonal, zero bias (WSRL's
+    kernel_scale_final: 1e-2 on antmaze and adroit, unset on kitchen); None: PyTorch's default init"""
     # LOGGING
     eval_every: PosInt = 2_500  # online env steps between evaluations (and one at online step 0)
     eval_episodes: PosInt = 10  # episodes per evaluation (deterministic actions, separate eval env)
     eval_starts: Literal["fixed", "fresh", "both"] = "fixed"
-    """start states of the evaluation episodes: fixed, the same ones at every evaluation (this project's bed); fresh,
-    new ones at every evaluation, as WSRL's one eval env seeded once per run (the thesis's protocol); both: each
-    evaluation plays both (evals.csv: success_rate and fresh_success_rate). Training is the same with any value"""
+    """start states of the evaluation episodes: fixed, the same ones at every evaluation (this project's bed);
+    fresh, new ones at every evaluation, as WSRL's one eval env seeded once per run (the thesis's protocol);
+    both: each evaluation plays both (evals.csv: fresh_success_rate too). Training is the same with any"""
     eval_envs: NonNegInt = 0
-    """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free, at
-    most --eval-episodes; 1: one after the other in this process); the results are the same"""
-    offline_eval_every: NonNegInt = 5_000  # offline gradient steps between evaluations during pretraining (0: none)
+    """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free,
+    at most --eval-episodes; 1: one after the other in this process); the results are the same"""
+    offline_eval_every: NonNegInt = 5_000  # offline gradient steps between evaluations (0: none)
     log_every: PosInt = 1_000  # steps between TensorBoard scalars and the progress line
     checkpoint_every: PosInt = 5_000  # steps between resumable checkpoints (online: at the next episode end)
     save_offline_every: NonNegInt = 0
     """offline gradient steps between kept offline checkpoints offline_{step}.pt, each loadable with
     --load-offline: fine-tuning from policies of different quality (thesis Fig. 5.6); 0: offline.pt only"""
     diagnostics: bool = False
-    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every --log-every
-    steps to diagnostics.csv, and keep actor and critic snapshots for SQOR / SQOG (plots/diagnostics.py)"""
-    snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots (diagnostics/step_{t}.pt)
-    snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the thesis's 30K)
-    offline_ratio: Unit = 0.0  # share of offline transitions in online batches (0: no offline replay, the thesis's)
+    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every
+    --log-every steps to diagnostics.csv; keep actor and critic snapshots for SQOR / SQOG (plots/)"""
+    snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots diagnostics/step_t.pt
+    snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the 30K)
+    offline_ratio: Unit = 0.0  # share of offline transitions in online batches (0: no offline replay)
     # IQL SPECIFIC
     expectile: Annotated[float, "in (0, 1)"] = 0.9
     """expectile tau of the value regression (protocol §6: antmaze 0.9, adroit and kitchen 0.7)"""
     awr_temperature: NonNeg = 10.0
-    """inverse temperature beta of the advantage weights exp(beta (Q - V)) (antmaze 10, adroit and kitchen 0.5)"""
+    """inverse temperature beta of the advantage weights exp(beta (Q - V)) (antmaze 10, adroit and kitchen
+    0.5)"""
     actor_dropout: Annotated[float, "in [0, 1)"] = 0.0
     """dropout after each hidden layer of the actor, in training only (adroit and kitchen 0.1)"""
-    beta0: NonNeg = 0.0  # online KL weight beta_0 toward the frozen offline actor (0: plain IQL; thesis §5.4: 5.0)
+    beta0: NonNeg = 0.0  # online KL weight beta_0 toward the frozen offline actor (0: plain IQL; §5.4: 5.0)
     t_kl: PosInt = 320_000  # KL annealing interval T_KL in online env steps (thesis §5.4: 320K)
     kl_schedule: Literal["linear", "constant"] = "linear"
     """linear: beta_0 max(1 - t/T_KL, 0), as anchor.py; constant: beta_0 throughout"""
 
 
-# Protocol §5 per domain for steps, batch, ensemble and evaluation, as the CQL family's; the networks and learning
-# rates of WSRL's iql_config.py and train_config.py in every domain (IQL_NETS: actor and critic 2x256, lr 3e-4 for
-# actor, critics and V, a state-independent std, the actor's last hidden layer at gain 1e-2, here the critics' too:
-# one flag for both); expectile / AWR temperature / dropout of protocol §6. The pointmaze preset is a project choice.
+# Protocol §5 per domain for steps, batch, ensemble and evaluation, as the CQL family's; the networks and
+# learning rates of WSRL's iql_config.py and train_config.py in every domain (IQL_NETS: actor and critic
+# 2x256, lr 3e-4 for actor, critics and V, a state-independent std, the actor's last hidden layer at gain
+# 1e-2, here the critics' too: one flag for both); expectile / AWR temperature / dropout of protocol §6. The
+# pointmaze preset is a project choice.
 IQL_NETS = dict(actor_hidden=(256, 256), critic_hidden=(256, 256), actor_lr=3e-4, critic_lr=3e-4,
                 std_parameterization="uniform", kernel_scale_final=1e-2)
 PRESETS = {
-    "antmaze": dict(offline_steps=1_000_000, online_steps=400_000, batch_size=512, num_critics=10, eval_every=5_000,
-                    eval_episodes=20, offline_eval_every=100_000, log_every=5_000, checkpoint_every=50_000,
-                    expectile=0.9, awr_temperature=10.0, actor_dropout=0.0, **IQL_NETS),
-    "adroit": dict(offline_steps=40_000, online_steps=400_000, batch_size=512, num_critics=10, eval_every=5_000,
-                   eval_episodes=20, offline_eval_every=10_000, log_every=5_000, checkpoint_every=50_000,
-                   expectile=0.7, awr_temperature=0.5, actor_dropout=0.1, **IQL_NETS),
-    "kitchen": dict(offline_steps=250_000, online_steps=400_000, batch_size=512, num_critics=10, eval_every=5_000,
-                    eval_episodes=20, offline_eval_every=50_000, log_every=5_000, checkpoint_every=50_000,
-                    expectile=0.7, awr_temperature=0.5, actor_dropout=0.1, **IQL_NETS),
-    "pointmaze": dict(expectile=0.9, awr_temperature=10.0, actor_dropout=0.0, **IQL_NETS),  # antmaze's IQL settings
+    "antmaze": dict(offline_steps=1_000_000, online_steps=400_000, batch_size=512, num_critics=10,
+                    eval_every=5_000, eval_episodes=20, offline_eval_every=100_000, log_every=5_000,
+                    checkpoint_every=50_000, expectile=0.9, awr_temperature=10.0, actor_dropout=0.0, **IQL_NETS),
+    "adroit": dict(offline_steps=40_000, online_steps=400_000, batch_size=512, num_critics=10,
+                   eval_every=5_000, eval_episodes=20, offline_eval_every=10_000, log_every=5_000,
+                   checkpoint_every=50_000, expectile=0.7, awr_temperature=0.5, actor_dropout=0.1, **IQL_NETS),
+    "kitchen": dict(offline_steps=250_000, online_steps=400_000, batch_size=512, num_critics=10,
+                    eval_every=5_000, eval_episodes=20, offline_eval_every=50_000, log_every=5_000,
+                    checkpoint_every=50_000, expectile=0.7, awr_temperature=0.5, actor_dropout=0.1, **IQL_NETS),
+    "pointmaze": dict(expectile=0.9, awr_temperature=10.0, actor_dropout=0.0, **IQL_NETS),  # antmaze's IQL
 }
 TASK_PRESETS = {  # door-binary: UTD 1 as WSRL's launch_cql_finetune.sh (Table C.1's 16 is ANCHOR's own)
     # a mid-distance pair: the far (1,1)->(6,6) is not solved within a CPU budget (0/10 after 18K updates)
@@ -179,14 +182,14 @@ def preset(env: str) -> Args:
 
 
 # ---- networks ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
-LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's std clip (wsrl/networks/actor_critic_nets.py)
-LAYERNORM_EPS = 1e-6  # flax's LayerNorm (torch's default 1e-5 shifts the small-init last hidden layer's output)
+# Shared: the same, byte for byte, in every file that has it, but for what algos/README.md lists as its own.
+LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's (wsrl/networks/actor_critic_nets.py)
+LAYERNORM_EPS = 1e-6  # flax's (torch's default 1e-5 shifts the small-init last hidden layer's output)
 
 
 def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> None:
-    """WSRL's kernel_scale_final (wsrl/networks/mlp.py): a last hidden layer orthogonal with a small gain and a zero
-    bias; weight [out, in] of an nn.Linear or [M, in, out] of an ensemble (one matrix per member)."""
+    """WSRL's kernel_scale_final (wsrl/networks/mlp.py): a last hidden layer orthogonal with a small gain and
+    a zero bias; weight [out, in] of an nn.Linear or [M, in, out] of an ensemble (one matrix per member)."""
     with torch.no_grad():
         for matrix in weight if weight.dim() == 3 else [weight]:
             nn.init.orthogonal_(matrix, gain=gain)
@@ -195,7 +198,8 @@ def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> 
 
 class Actor(nn.Module):
     """Tanh-squashed Gaussian policy: MLP (LayerNorm unless layernorm=False, ReLU) -> mean and log-std, the
-    log-std a head on the MLP (std_parameterization "exp") or one parameter per action dimension ("uniform")."""
+    log-std a head on the MLP (std_parameterization "exp") or one parameter per action dimension ("uniform")
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], layernorm: bool = True,
                  std_parameterization: str = "exp", kernel_scale_final: float | None = None):
@@ -211,7 +215,8 @@ class Actor(nn.Module):
         self.trunk = nn.Sequential(*layers)
         self.mean = nn.Linear(d, act_dim)
         self.state_dependent_std = std_parameterization == "exp"
-        self.log_std = nn.Linear(d, act_dim) if self.state_dependent_std else nn.Parameter(torch.zeros(act_dim))
+        state_dependent = self.state_dependent_std
+        self.log_std = nn.Linear(d, act_dim) if state_dependent else nn.Parameter(torch.zeros(act_dim))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(obs)
@@ -224,13 +229,14 @@ class Actor(nn.Module):
         return self.sample_from(*self(obs), num_samples)
 
     @staticmethod
-    def sample_from(mean: torch.Tensor, log_std: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample_from(mean: torch.Tensor, log_std: torch.Tensor,
+                    num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if num_samples is not None:
             mean, log_std = (x.unsqueeze(1).expand(-1, num_samples, -1) for x in (mean, log_std))
         # randn of the shape (not randn_like of an expanded tensor): compiled code draws the same numbers
         eps = torch.randn(mean.shape, device=mean.device, dtype=mean.dtype)
         pre_tanh = mean + log_std.exp() * eps
-        # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)) for stability
+        # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)): stable
         log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
         return torch.tanh(pre_tanh), log_prob
@@ -241,10 +247,10 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked weights (one
-    batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless layernorm=False) and ReLU;
-    the output layer is one for all members, as in WSRL, whose ensemblize vmaps only the hidden MLP and whose
-    Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
+    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked
+    weights (one batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless
+    layernorm=False) and ReLU; the output layer is one for all members, as in WSRL, whose ensemblize vmaps
+    only the hidden MLP and whose Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True,
                  kernel_scale_final: float | None = None):
@@ -255,26 +261,29 @@ class CriticEnsemble(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
             bound = 1.0 / math.sqrt(fan_in)  # the nn.Linear default, per member
-            self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
+            weight = torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)
+            self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
         if kernel_scale_final is not None and hidden:
             small_orthogonal_(self.weights[-1], self.biases[-1], kernel_scale_final)
-        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
-        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
+        normed = [h for h in hidden if layernorm]
+        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in normed])
+        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in normed])
         self.head = nn.Linear(sizes[-1], 1)  # shared by all members
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
-        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N].
+        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N]
 
         detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta).
         """
-        def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the selected members', maybe detached
+        def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the members', maybe detached
             param = param[members] if stacked and members is not None else param
             return param.detach() if detach_params else param
 
         x = torch.cat([obs, action], -1)
-        x = x.unsqueeze(0).expand(self.num_critics if members is None else len(members), *x.shape)  # [M, N, in]
+        num_members = self.num_critics if members is None else len(members)
+        x = x.unsqueeze(0).expand(num_members, *x.shape)  # [M, N, in]
         for k, (weight, bias) in enumerate(zip(self.weights, self.biases)):
             x = torch.baddbmm(use(bias), x, use(weight))  # [M, N, hidden]
             if k < len(self.norm_scales):
@@ -282,11 +291,13 @@ class CriticEnsemble(nn.Module):
                 x = torch.addcmul(use(self.norm_shifts[k]), x, use(self.norm_scales[k])).relu_()
             else:  # a hidden layer without LayerNorm
                 x = x.relu_()
-        return F.linear(x, use(self.head.weight, stacked=False), use(self.head.bias, stacked=False)).squeeze(-1)
+        head_weight, head_bias = use(self.head.weight, stacked=False), use(self.head.bias, stacked=False)
+        return F.linear(x, head_weight, head_bias).squeeze(-1)
 
     def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
                         members: torch.Tensor | None = None) -> torch.Tensor:
-        """Q of the selected members on each state with each of its n actions: obs [B, o], actions [B, n, a] -> [M, B, n]."""
+        """Q of the selected members on each state with each of its n actions: obs [B, o], actions [B, n, a]
+        -> [M, B, n]."""
         batch_size, n, act_dim = actions.shape
         obs = obs.repeat_interleave(n, 0) if n > 1 else obs
         return self(obs, actions.reshape(batch_size * n, act_dim), members).view(-1, batch_size, n)
@@ -298,7 +309,7 @@ class Agent:
     critic: CriticEnsemble
     target_critic: CriticEnsemble
     temperature_param: torch.Tensor  # softplus of it: the entropy temperature (WSRL's GeqLagrangeMultiplier)
-    cql_multiplier_param: torch.Tensor  # softplus of it: the Lagrange multiplier of the CQL gap (--cql-lagrange)
+    cql_multiplier_param: torch.Tensor  # softplus of it: the CQL gap's Lagrange multiplier (--cql-lagrange)
     actor_optimizer: torch.optim.Optimizer
     critic_optimizer: torch.optim.Optimizer
     temperature_optimizer: torch.optim.Optimizer
@@ -307,7 +318,8 @@ class Agent:
     def modules(self) -> dict[str, object]:
         """Everything a checkpoint stores."""
         return {k: getattr(self, k) for k in (
-            "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer", "temperature_optimizer",
+            "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer",
+            "temperature_optimizer",
             "multiplier_optimizer")}
 
 
@@ -316,14 +328,14 @@ class Agent:
 # ---- algorithm ----
 # The method: its losses and update steps (CQL's here are shared by the CQL family; algos/README.md).
 def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
-    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None (all
-    members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
+    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None
+    (all members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
     return torch.randint(num_critics, (k,), device=device) if k < num_critics else None
 
 
 class Dropout(nn.Module):
-    """flax's Dropout: in training, each unit kept where a uniform draw is below 1 - rate (jax.random.bernoulli's
-    mask) and scaled by 1 / (1 - rate)."""
+    """flax's Dropout: in training, each unit kept where a uniform draw is below 1 - rate
+    (jax.random.bernoulli's mask) and scaled by 1 / (1 - rate)."""
 
     def __init__(self, rate: float):
         super().__init__()
@@ -333,18 +345,21 @@ class Dropout(nn.Module):
         if not self.training:
             return x
         keep = 1.0 - self.rate
-        return torch.where(torch.rand(x.shape, device=x.device) < keep, x / keep, torch.zeros((), dtype=x.dtype, device=x.device))
+        return torch.where(torch.rand(x.shape, device=x.device) < keep, x / keep,
+                           torch.zeros((), dtype=x.dtype, device=x.device))
 
 
 class GaussianActor(Actor):
     """The shared actor as a Gaussian without tanh, dropout in training; acting drops nothing and clips."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], dropout: float, layernorm: bool = True,
-                 std_parameterization: str = "uniform", kernel_scale_final: float | None = None):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], dropout: float,
+                 layernorm: bool = True, std_parameterization: str = "uniform",
+                 kernel_scale_final: float | None = None):
         super().__init__(obs_dim, act_dim, hidden, layernorm, std_parameterization, kernel_scale_final)
         if dropout > 0:  # after each hidden Linear, before its LayerNorm and ReLU, as WSRL's MLP
-            self.trunk = nn.Sequential(*[m for layer in self.trunk
-                                         for m in ([layer, Dropout(dropout)] if isinstance(layer, nn.Linear) else [layer])])
+            with_dropout = [[layer, Dropout(dropout)] if isinstance(layer, nn.Linear) else [layer]
+                            for layer in self.trunk]
+            self.trunk = nn.Sequential(*[m for layers in with_dropout for m in layers])
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
@@ -365,13 +380,14 @@ class IQLAgent(Agent):
 
 
 def make_iql_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> IQLAgent:
-    """IQL's agent: the Gaussian actor, the critic ensemble and its target, and V. IQL has no entropy temperature and
-    no CQL multiplier: their entries hold untrained placeholders, so that the checkpoints keep the shared layout."""
+    """IQL's agent: the Gaussian actor, the critic ensemble and its target, and V. IQL has no entropy
+    temperature and no CQL multiplier: their entries hold untrained placeholders, so that the checkpoints keep
+    the shared layout."""
     actor = GaussianActor(obs_dim, act_dim, args.actor_hidden, args.actor_dropout, args.actor_layernorm,
                           args.std_parameterization, args.kernel_scale_final).to(device)
-    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics, args.critic_layernorm,
-                                            kernel_scale_final=args.kernel_scale_final).to(device)
-                             for _ in range(2))
+    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics,
+                                            args.critic_layernorm, kernel_scale_final=args.kernel_scale_final)
+                             .to(device) for _ in range(2))
     target_critic.load_state_dict(critic.state_dict())
     target_critic.requires_grad_(False)
     value = CriticEnsemble(obs_dim, args.critic_hidden, 1, args.critic_layernorm).to(device)
@@ -384,19 +400,21 @@ def make_iql_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device)
 
 
 def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
-    """|tau - 1(diff < 0)| diff^2 for diff = target - V: tau 0.5 is half the squared error, tau -> 1 fits the max."""
+    """|tau - 1(diff < 0)| diff^2 for diff = target - V: tau 0.5 is half the squared error, tau -> 1 fits the
+    max."""
     return (expectile - (diff < 0).float()).abs() * diff.pow(2)
 
 
 def advantage_target(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args) -> torch.Tensor:
-    """The min over 2 random target members of Q(s, a_data) [B], without gradient (each loss draws its own members,
-    as WSRL's _get_ensemble_q_value)."""
+    """The min over 2 random target members of Q(s, a_data) [B], without gradient (each loss draws its own
+    members, as WSRL's _get_ensemble_q_value)."""
     with torch.no_grad():
         members = random_members(args.num_critics, 2, batch["obs"].device)
         return agent.target_critic(batch["obs"], batch["actions"], members).min(0).values
 
 
-def value_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args) -> tuple[torch.Tensor, torch.Tensor]:
+def value_loss(agent: IQLAgent, batch: dict[str, torch.Tensor],
+               args: Args) -> tuple[torch.Tensor, torch.Tensor]:
     """Expectile regression of V(s) on the target members' Q(s, a_data); also that Q's batch mean."""
     q_target = advantage_target(agent, batch, args)  # [B]
     v = agent.value(batch["obs"], batch["obs"][:, :0])[0]  # [B]; V takes an action of width 0
@@ -404,36 +422,41 @@ def value_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args) -> t
 
 
 def q_loss(agent: IQLAgent, batch: dict[str, torch.Tensor], next_v: torch.Tensor, args: Args) -> torch.Tensor:
-    """Every member's squared error against r + gamma (1 - d) V(s'): the mean over members and batch (WSRL's iql.py)."""
+    """Every member's squared error against r + gamma (1 - d) V(s'): the mean over members and batch (WSRL's
+    iql.py)."""
     target = batch["rewards"] + args.gamma * (1.0 - batch["terminals"]) * next_v  # [B]
     return (agent.critic(batch["obs"], batch["actions"]) - target).pow(2).mean()
 
 
-def gaussian_kl(mean: torch.Tensor, log_std: torch.Tensor, mean_off: torch.Tensor, log_std_off: torch.Tensor) -> torch.Tensor:
-    """KL(N(mean, std) || N(mean_off, std_off)) of diagonal Gaussians, summed over action dims: [B] (anchor.py's;
-    no tanh here, so it is the KL of the policies themselves)."""
+def gaussian_kl(mean: torch.Tensor, log_std: torch.Tensor, mean_off: torch.Tensor,
+                log_std_off: torch.Tensor) -> torch.Tensor:
+    """KL(N(mean, std) || N(mean_off, std_off)) of diagonal Gaussians, summed over action dims: [B]
+    (anchor.py's; no tanh here, so it is the KL of the policies themselves)."""
     var_ratio = (2 * (log_std - log_std_off)).exp()
-    return (log_std_off - log_std + 0.5 * (var_ratio + ((mean - mean_off) / log_std_off.exp()).pow(2)) - 0.5).sum(-1)
+    mean_term = ((mean - mean_off) / log_std_off.exp()).pow(2)
+    return (log_std_off - log_std + 0.5 * (var_ratio + mean_term) - 0.5).sum(-1)
 
 
 def actor_loss(agent: IQLAgent, batch: dict[str, torch.Tensor],
                args: Args) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-    """Advantage-weighted regression -E[min(exp(beta A), 100) log pi(a_data|s)], A = Q - V(s) on target members of its
-    own draw and V before the update, without gradient: the loss reaches neither Q nor V. Also the weights [B] and the
-    policy's (mean, log-std) on the batch."""
+    """Advantage-weighted regression -E[min(exp(beta A), 100) log pi(a_data|s)], A = Q - V(s) on target
+    members of its own draw and V before the update, without gradient: the loss reaches neither Q nor V. Also
+    the weights [B] and the policy's (mean, log-std) on the batch."""
     with torch.no_grad():
-        advantage = advantage_target(agent, batch, args) - agent.value(batch["obs"], batch["obs"][:, :0])[0]  # [B]
+        # [B]
+        advantage = advantage_target(agent, batch, args) - agent.value(batch["obs"], batch["obs"][:, :0])[0]
     weights = (args.awr_temperature * advantage).exp().clamp(max=100.0)  # [B], IQL's clip
     mean, log_std = agent.actor(batch["obs"])
     z = (batch["actions"] - mean) / log_std.exp()
-    log_prob = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)  # of the unsquashed Gaussian: [B]
+    # of the unsquashed Gaussian: [B]
+    log_prob = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     return -(weights * log_prob).mean(), weights, (mean, log_std)
 
 
 def offline_policy_kl(policy: tuple[torch.Tensor, torch.Tensor], obs: torch.Tensor,
                       offline_actor: Actor | None) -> torch.Tensor:
-    """The thesis's optional online term for IQL (§5.4), anchor.py's: E_s KL(pi || pi_off) on the batch states,
-    policy the actor's (mean, log-std) there; 0 without pi_off (--beta0 0, plain IQL)."""
+    """The thesis's optional online term for IQL (§5.4), anchor.py's: E_s KL(pi || pi_off) on the batch
+    states, policy the actor's (mean, log-std) there; 0 without pi_off (--beta0 0, plain IQL)."""
     if offline_actor is None:
         return torch.zeros((), device=obs.device)
     with torch.no_grad():
@@ -446,15 +469,16 @@ def kl_weight_schedule(step: int, args: Args) -> float:
     return args.beta0 if args.kl_schedule == "constant" else args.beta0 * max(1.0 - step / args.t_kl, 0.0)
 
 
-def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor,
-                    fixed_actions: torch.Tensor) -> torch.Tensor:
+def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor,
+                    actions: torch.Tensor, fixed_actions: torch.Tensor) -> torch.Tensor:
     """E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .)) (thesis Eq. 3.5), gradients into Q only.
 
     The softmax runs over each state's data action and the K fixed actions; Q and Q_off are the ensemble
     means. obs [B, o], actions [B, A], fixed_actions [K, A].
     """
     batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
-    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)  # [B, K+1, A]
+    # [B, K+1, A]
+    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)
     with torch.no_grad():
         log_p = F.log_softmax(offline_critic.forward_actions(obs, candidates).mean(0), -1)  # [B, K+1]
     log_q = F.log_softmax(critic.forward_actions(obs, candidates).mean(0), -1)
@@ -463,8 +487,9 @@ def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs:
 
 def optimizer_step(loss: torch.Tensor, optimizers: list[torch.optim.Optimizer],
                    idle: tuple[torch.optim.Optimizer, ...] = ()) -> None:
-    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's agent
-    does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves them."""
+    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's
+    agent does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves
+    them."""
     for optimizer in (*optimizers, *idle):
         optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -482,11 +507,12 @@ def soft_update(agent: Agent, tau: float) -> None:
         torch._foreach_lerp_(list(agent.target_critic.parameters()), list(agent.critic.parameters()), tau)
 
 
-def update_step(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args, offline_actor: Actor | None = None,
+def update_step(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args,
+                offline_actor: Actor | None = None,
                 kl_weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """One update of V, the critics and the actor, as WSRL's IQL update: every loss at the parameters before it (the
-    critics' target r + gamma V(s'), the actor's advantage with V before its step), then the target update. Returns
-    detached losses."""
+    """One update of V, the critics and the actor, as WSRL's IQL update: every loss at the parameters before
+    it (the critics' target r + gamma V(s'), the actor's advantage with V before its step), then the target
+    update. Returns detached losses."""
     with torch.no_grad():
         next_v = agent.value(batch["next_obs"], batch["obs"][:, :0])[0]  # [B]
     v_loss, q_target_mean = value_loss(agent, batch, args)
@@ -495,19 +521,18 @@ def update_step(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args, off
     awr_loss, weights, policy = actor_loss(agent, batch, args)
     kl = offline_policy_kl(policy, batch["obs"], offline_actor)
     policy_loss = awr_loss + kl_weight * kl  # beta_t KL(pi || pi_off): 0 in plain IQL
-    optimizer_step(v_loss + critic_loss + policy_loss, [agent.value_optimizer, agent.critic_optimizer, agent.actor_optimizer])
+    optimizer_step(v_loss + critic_loss + policy_loss,
+                   [agent.value_optimizer, agent.critic_optimizer, agent.actor_optimizer])
     soft_update(agent, args.tau)
-    return {
-        "losses/value": v_loss.detach(), "losses/critic_td": critic_loss.detach(), "losses/actor": policy_loss.detach(),
-        "losses/q_data": q_target_mean, "charts/awr_weight": weights.mean(), "anchor/kl": kl.detach(),
-        "anchor/beta": kl_weight.detach(),
-    }
+    return {"losses/value": v_loss.detach(), "losses/critic_td": critic_loss.detach(),
+            "losses/actor": policy_loss.detach(), "losses/q_data": q_target_mean,
+            "charts/awr_weight": weights.mean(), "anchor/kl": kl.detach(), "anchor/beta": kl_weight.detach(),}
 
 
 # ---- replay and evaluation ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
+# Shared: the same, byte for byte, in every file that has it, but for what algos/README.md lists as its own.
 class ReplayBuffer:
-    """Transitions as preallocated tensors on the device, one per column; batches are drawn with torch.randint."""
+    """Transitions as preallocated tensors on the device, one per column; batches drawn with torch.randint."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
         self.columns = {"obs": torch.zeros(capacity, obs_dim, device=device),
@@ -518,7 +543,8 @@ class ReplayBuffer:
         self.size = 0
 
     @classmethod
-    def from_offline(cls, offline: data.OfflineData, device: torch.device, **extra: np.ndarray) -> "ReplayBuffer":
+    def from_offline(cls, offline: data.OfflineData, device: torch.device,
+                     **extra: np.ndarray) -> "ReplayBuffer":
         """The offline dataset as a buffer; extra: more per-transition columns of the same length."""
         buffer = cls(len(offline), offline.observations.shape[1], offline.actions.shape[1], device)
         arrays = {"obs": offline.observations, "actions": offline.actions, "rewards": offline.rewards,
@@ -538,7 +564,8 @@ class ReplayBuffer:
         return {name: column[idx] for name, column in self.columns.items()}
 
     def state_dict(self) -> dict:
-        return {"size": self.size, **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
+        return {"size": self.size,
+                **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         self.size = state["size"]
@@ -567,7 +594,8 @@ def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int
     the same results (the actor is asked for one env's action at a time either way)."""
 
     def policy(obs: np.ndarray) -> np.ndarray:
-        return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0].cpu().numpy()
+        action = actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0]
+        return action.cpu().numpy()
 
     seeds = [EVAL_SEED + k for k in range(episodes)] if seeds is None else seeds
     results = env.run_episodes(policy, seeds)  # [(success, return)]
@@ -576,19 +604,20 @@ def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int
 
 def evaluations(args: Args, actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, phase: str, step: int,
                 device: torch.device) -> tuple[float, float, float, float]:
-    """One evaluation under --eval-starts: (success, return) on the fixed starts, then on fresh ones, NaN for a kind
-    not played. The fresh starts are new at every evaluation, as WSRL's eval env, seeded once per run, draws them;
-    here each episode's reset seed comes from a stream of their own keyed by (--seed, phase, step), so that a
-    resumed run plays the same episodes and nothing of training's random streams is drawn."""
-    fixed = evaluate(actor, env, args.eval_episodes, device) if args.eval_starts != "fresh" else (math.nan, math.nan)
+    """One evaluation under --eval-starts: (success, return) on the fixed starts, then on fresh ones, NaN for
+    a kind not played. The fresh starts are new at every evaluation, as WSRL's eval env, seeded once per run,
+    draws them; here each episode's reset seed comes from a stream of their own keyed by (--seed, phase,
+    step), so that a resumed run plays the same episodes and nothing of training's random streams is drawn."""
+    episodes = args.eval_episodes
+    fixed = (math.nan, math.nan) if args.eval_starts == "fresh" else evaluate(actor, env, episodes, device)
     if args.eval_starts == "fixed":
         return (*fixed, math.nan, math.nan)
     stream = np.random.SeedSequence([FRESH_EVAL_SEED, args.seed, int(phase == "online"), step])
-    return (*fixed, *evaluate(actor, env, args.eval_episodes, device, stream.generate_state(args.eval_episodes).tolist()))
+    return (*fixed, *evaluate(actor, env, episodes, device, stream.generate_state(episodes).tolist()))
 
 
 def policy_action(actor: Actor, obs: np.ndarray, device: torch.device) -> np.ndarray:
-    """A sample of the policy in one observation, for the env (which needs it on the host: one sync per step)."""
+    """The policy's deterministic action in one observation, for the env (on the host: one sync per step)."""
     return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
 
 
@@ -598,7 +627,8 @@ def episode_seed(args: Args, episode: int) -> int:
 
 
 def load_offline_data(args: Args) -> data.OfflineData:
-    """The task's offline dataset (or --dataset), a missing or malformed one refused in one line that says how to fix it."""
+    """The task's offline dataset (or --dataset), a missing or malformed one refused in one line that says how
+    to fix it."""
     try:
         return data.load_dataset(args.env, args.dataset)
     except data.DatasetError as e:
@@ -606,11 +636,13 @@ def load_offline_data(args: Args) -> data.OfflineData:
 
 
 def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused in one line."""
+    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused
+    in one line."""
     maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
     try:
-        return (data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(
-            args.env, layout, args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads()), **maze))
+        workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
+        return (data.make_env(args.env, layout, train=True, **maze),
+                data.make_eval_env(args.env, layout, workers, **maze))
     except ValueError as e:
         refuse(f"--maze-start / --maze-goal: {e}")
 
@@ -624,14 +656,14 @@ def main(args: Args) -> Path:
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
-    # task and data (an --load-offline checkpoint is read first: a wrong file is refused before the dataset loads)
-    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM) if args.load_offline else None
+    # task and data (a --load-offline checkpoint is read first: a wrong file is refused before the data loads)
+    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM)  # None without one
     offline = load_offline_data(args)
     env, eval_env = make_envs(args, offline.layout)
     obs_dim, act_dim = env.observation_dim, env.action_dim
     offline_buffer = ReplayBuffer.from_offline(offline, device)
-    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "
-          f"device {device}, run dir {run_dir}", flush=True)
+    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, "
+          f"act {act_dim}, device {device}, run dir {run_dir}", flush=True)
 
     # agent, and the run's state: new, from --load-offline, or where --resume left off
     agent = make_iql_agent(args, obs_dim, act_dim, device)
@@ -645,8 +677,9 @@ def main(args: Args) -> Path:
     guard = FiniteGuard(run_dir, state["phase"], state["step"])
     stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
 
-    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
-        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
+    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (agent)
+        # seconds trained, over every process of the run (Table C.2)
+        state["train_time"] = logger.train_time()
         save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
 
     # offline phase: IQL on the dataset
@@ -659,12 +692,15 @@ def main(args: Args) -> Path:
             if step % args.log_every == 0 or step == args.offline_steps:
                 guard.check("offline", step)
                 logger.scalars(losses, step)
-                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
+                logger.progress("offline", step, args.offline_steps, step - last_log, 0,
+                                args.offline_steps - step)
                 last_log = step
             else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
-                logger.tick("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
+                logger.tick("offline", step, args.offline_steps, step - last_log, 0,
+                            args.offline_steps - step)
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
-                logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
+                logger.eval("offline", step,
+                            *evaluations(args, agent.actor, eval_env, "offline", step, device))
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
                 save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
             if step % args.checkpoint_every == 0 and step < args.offline_steps:
@@ -678,7 +714,8 @@ def main(args: Args) -> Path:
     offline_actor = None  # pi_off of the KL term: a copy, as in anchor.py, so that building it draws nothing
     if args.beta0 > 0:
         offline_actor = copy.deepcopy(agent.actor).requires_grad_(False).eval()  # eval: no dropout in pi_off
-        offline_actor.load_state_dict(torch.load(args.load_offline or run_dir / "offline.pt", map_location=device,
+        offline_path = args.load_offline or run_dir / "offline.pt"
+        offline_actor.load_state_dict(torch.load(offline_path, map_location=device,
                                                  weights_only=False)["agent"]["actor"])
     kl_weight = torch.zeros((), device=device)
     set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
@@ -687,8 +724,8 @@ def main(args: Args) -> Path:
     diagnostics = None  # IQL has no critic-shift penalty; the diagnostics measure its Q ensemble
     if args.diagnostics:  # with 10 fixed actions, cql.py's default --critic-shift-actions
         offline_critic = frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device)
-        diagnostics = CriticDiagnostics(args, run_dir, state, offline_critic, fixed_shift_actions(10, act_dim, args.seed, device),
-                                        device)
+        diagnostics = CriticDiagnostics(args, run_dir, state, offline_critic,
+                                        fixed_shift_actions(10, act_dim, args.seed, device), device)
 
     obs = env.reset(seed=episode_seed(args, state["episode"]))
     last_log, updates_since_log, next_action = state["step"], 0, None
@@ -701,12 +738,13 @@ def main(args: Args) -> Path:
         action = policy_action(agent.actor, obs, device) if next_action is None else next_action
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # time-limit ends are not terminal: they are bootstrapped
-        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
+        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs,
+                          terminals=float(terminated))
         obs = next_obs
         state["step"] = step = step + 1
-        # --act-before-update: the next action before this step's update, so that on a GPU the env step overlaps it
-        next_action = (policy_action(agent.actor, obs, device) if args.act_before_update and step < args.online_steps
-                       and not (terminated or truncated) else None)
+        # --act-before-update: the next action before this step's update (on a GPU the env step overlaps it)
+        acts_early = args.act_before_update and step < args.online_steps and not (terminated or truncated)
+        next_action = policy_action(agent.actor, obs, device) if acts_early else None
         # no update before the online buffer holds a batch (WSRL's finetune.py), from a zero warm-up too
         if step > args.warmup_steps and online_buffer.size >= args.batch_size:
             for _ in range(args.utd):
@@ -732,7 +770,8 @@ def main(args: Args) -> Path:
                 save("checkpoint.pt")
             stop.at_safe_point(save, run_dir, "online", step)
             obs = env.reset(seed=episode_seed(args, state["episode"]))
-    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
+    logger.eval("online", state["step"],
+                *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
     save("final.pt")
     state["finished"] = True
     save("checkpoint.pt")
@@ -1211,8 +1250,10 @@ def non_finite_tensors(tree, name: str = "") -> list[str]:
     return [name] if torch.is_tensor(tree) and tree.is_floating_point() and not torch.isfinite(tree).all() else []
 
 
-def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
+def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> dict | None:
     """An offline.pt of a pretraining this file can start from (starts_from: the algorithm files that wrote it)."""
+    if not path:
+        return None
     checkpoint = read_checkpoint(path, "--load-offline")
     if "architecture" not in checkpoint:
         refuse(f"--load-offline {path}: not an offline checkpoint of algos/ (no 'architecture' entry)")

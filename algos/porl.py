@@ -35,10 +35,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, NoReturn, Optional
 
-# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a run
-# alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by side must
-# not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy; sweep.py does
-# it, and sets PASSIVE where its runs would share cores). A value the user set wins.
+# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a
+# run alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by
+# side must not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy;
+# sweep.py does it, and sets PASSIVE where its runs would share cores). A value the user set wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")
 
 import numpy as np  # noqa: E402
@@ -51,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import data  # noqa: E402
 
 ALGO = "porl"
-STARTS_FROM = ("cql", "anchor", "calql", "porl", "wsrl")  # --load-offline: any CQL-family pretraining (one agent)
+STARTS_FROM = ("cql", "anchor", "calql", "porl", "wsrl")  # --load-offline: any CQL-family pretraining
 
 
 # ---- config ----
@@ -68,35 +68,36 @@ class Args:
     # GENERAL
     env: str = "pointmaze-umaze"  # task name; `python algos/data.py` lists the 12 tasks
     seed: NonNegInt = 0  # seed of torch, the batches and the env resets
-    dataset: Optional[str] = None  # Minari id, D4RL .hdf5 or AWAC .npy paths (comma-separated); default the task's
-    run_dir: Optional[str] = None  # where the run writes its files; default runs/{env}__{algo}__s{seed}__{time}
+    dataset: Optional[str] = None  # Minari id, D4RL .hdf5 or AWAC .npy paths (a,b); default the task's
+    run_dir: Optional[str] = None  # where the run writes; default runs/{env}__{algo}__s{seed}__{time}
     resume: Optional[str] = None
-    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only --online-steps
-    (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project may differ from it"""
-    overwrite: bool = False  # with --run-dir: replace a run's files (else a --run-dir that holds files is refused)
+    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only
+    --online-steps (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project
+    may differ from it"""
+    overwrite: bool = False  # with --run-dir: replace a run's files (a --run-dir holding files is refused)
     load_offline: Optional[str] = None  # an offline.pt to start from: skips the offline phase
     device: str = "auto"  # torch device; auto picks cuda when available
     compile: bool = False  # torch.compile the update step
-    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"  # reduce-overhead: a CUDA graph
-    act_before_update: bool = False  # online: act before the update, so that on a GPU the env step overlaps it
-    threads: NonNegInt = 0  # CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"  # reduce-overhead: graphs
+    act_before_update: bool = False  # online: act before the update (on a GPU the env step overlaps it)
+    threads: NonNegInt = 0  # torch's CPU threads (0: one per core); N runs on C cores side by side: C / N
     track: bool = False  # also log to Weights & Biases (needs `pip install wandb`)
     wandb_project: str = "anchor-o2o"  # W&B project, with --track
-    maze_start: Optional[tuple[NonNegInt, NonNegInt]] = None  # maze start cell (row, column); default the task's
-    maze_goal: Optional[tuple[NonNegInt, NonNegInt]] = None  # (row, column) of the maze's goal cell; default the task's
+    maze_start: Optional[tuple[NonNegInt, NonNegInt]] = None  # start cell (row, column); default the task's
+    maze_goal: Optional[tuple[NonNegInt, NonNegInt]] = None  # goal cell (row, column); default the task's
     # TRAINING
-    offline_steps: NonNegInt = 10_000  # offline gradient steps (0: none, online starts from the initialisation)
+    offline_steps: NonNegInt = 10_000  # offline gradient steps (0: none, online starts from initial weights)
     online_steps: NonNegInt = 15_000  # online env steps (the warm-up included; 0: the offline phase only)
     batch_size: PosInt = 256  # transitions per gradient step
     utd: PosInt = 1
-    """critic steps per online env step (update-to-data ratio); above 1 as WSRL's update_high_utd: one batch of utd x
-    --batch-size split into utd minibatches, a critic step on each, then one actor step on the whole batch"""
+    """critic steps per online env step (update-to-data ratio); above 1 as WSRL's update_high_utd: one batch
+    of utd x --batch-size split into utd minibatches, a critic step on each, then one actor step on all"""
     gamma: Unit = 0.99  # discount
     tau: Annotated[float, "in (0, 1]"] = 0.005  # target network soft-update rate
     actor_lr: Positive = 1e-4  # actor Adam learning rate
     critic_lr: Positive = 3e-4  # critic Adam learning rate
-    online_actor_lr: Optional[Positive] = None  # actor learning rate online (default --actor-lr; thesis Fig. 3.3)
-    online_critic_lr: Optional[Positive] = None  # critic learning rate online (default --critic-lr; thesis Fig. 3.3)
+    online_actor_lr: Optional[Positive] = None  # actor learning rate online (default --actor-lr; Fig. 3.3)
+    online_critic_lr: Optional[Positive] = None  # critic learning rate online (default --critic-lr; Fig. 3.3)
     temperature_lr: Positive = 1e-4  # entropy temperature Adam learning rate
     init_temperature: Positive = 1.0  # initial entropy temperature (target entropy is -|A|)
     # NETWORK
@@ -106,79 +107,82 @@ class Args:
     critic_layernorm: bool = True  # LayerNorm in the critic's hidden layers (thesis Fig. 3.3: without)
     actor_layernorm: bool = True  # LayerNorm in the actor's hidden layers (thesis Fig. 3.3: without)
     std_parameterization: Literal["exp", "uniform"] = "exp"
-    """policy std: exp, a state-dependent log-std head; uniform, one learned log-std per action dimension (WSRL:
-    antmaze and IQL uniform, adroit and kitchen exp); either way clipped to [1e-5, 10] as WSRL's"""
+    """policy std: exp, a state-dependent log-std head; uniform, one learned log-std per action dimension
+    (WSRL: antmaze and IQL uniform, adroit and kitchen exp); either way clipped to [1e-5, 10] as WSRL's"""
     kernel_scale_final: Optional[Positive] = None
-    """initial gain of the last hidden layer of actor and critics: orthogonal, zero bias (WSRL's kernel_scale_final:
-    1e-2 on antmaze and adroit, unset on kitchen); None: PyTorch's default initialisation"""
+    """initial gain of the last hidden layer of actor and critics: orthogonal, zero bias (WSRL's
+    kernel_scale_final: 1e-2 on antmaze and adroit, unset on kitchen); None: PyTorch's default init"""
     # LOGGING
     eval_every: PosInt = 2_500  # online env steps between evaluations (and one at online step 0)
     eval_episodes: PosInt = 10  # episodes per evaluation (deterministic actions, separate eval env)
     eval_starts: Literal["fixed", "fresh", "both"] = "fixed"
-    """start states of the evaluation episodes: fixed, the same ones at every evaluation (this project's bed); fresh,
-    new ones at every evaluation, as WSRL's one eval env seeded once per run (the thesis's protocol); both: each
-    evaluation plays both (evals.csv: success_rate and fresh_success_rate). Training is the same with any value"""
+    """start states of the evaluation episodes: fixed, the same ones at every evaluation (this project's bed);
+    fresh, new ones at every evaluation, as WSRL's one eval env seeded once per run (the thesis's protocol);
+    both: each evaluation plays both (evals.csv: fresh_success_rate too). Training is the same with any"""
     eval_envs: NonNegInt = 0
-    """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free, at
-    most --eval-episodes; 1: one after the other in this process); the results are the same"""
-    offline_eval_every: NonNegInt = 5_000  # offline gradient steps between evaluations during pretraining (0: none)
+    """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free,
+    at most --eval-episodes; 1: one after the other in this process); the results are the same"""
+    offline_eval_every: NonNegInt = 5_000  # offline gradient steps between evaluations (0: none)
     log_every: PosInt = 1_000  # steps between TensorBoard scalars and the progress line
     checkpoint_every: PosInt = 5_000  # steps between resumable checkpoints (online: at the next episode end)
     save_offline_every: NonNegInt = 0
     """offline gradient steps between kept offline checkpoints offline_{step}.pt, each loadable with
     --load-offline: fine-tuning from policies of different quality (thesis Fig. 5.6); 0: offline.pt only"""
     diagnostics: bool = False
-    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every --log-every
-    steps to diagnostics.csv, and keep actor and critic snapshots for SQOR / SQOG (plots/diagnostics.py)"""
-    snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots (diagnostics/step_{t}.pt)
-    snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the thesis's 30K)
+    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every
+    --log-every steps to diagnostics.csv; keep actor and critic snapshots for SQOR / SQOG (plots/)"""
+    snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots diagnostics/step_t.pt
+    snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the 30K)
     # CQL SPECIFIC
     alpha_off: NonNeg = 5.0  # CQL penalty weight offline
     alpha_on: NonNeg = 0.0  # CQL penalty weight online (PORL: 0, plain SAC)
-    cql_n_actions: PosInt = 4  # actions per state of each kind (uniform, policy, next-state policy) in the logsumexp
-    cql_importance_sample: bool = True  # importance-sampled logsumexp (subtract the log-density of each sampled action)
+    cql_n_actions: PosInt = 4  # logsumexp actions per state of each kind (uniform, policy, next-state policy)
+    cql_importance_sample: bool = True  # importance-sampled logsumexp (less each sample's log-density)
     cql_temperature: Positive = 1.0  # temperature of the logsumexp
     cql_lagrange: bool = False
-    """the CQL weight is a Lagrange multiplier (init 1) on the gap, in alpha's place; alpha > 0 only turns the term
-    on (antmaze; WSRL's cql_autotune_alpha)"""
-    cql_target_gap: Annotated[float, "finite"] = 0.8  # target of the logsumexp - Q(data) gap, with --cql-lagrange
-    cql_multiplier_lr: Positive = 3e-4  # Adam rate of the Lagrange multiplier (WSRL's cql_alpha_lagrange optimiser)
+    """the CQL weight is a Lagrange multiplier (init 1) on the gap, in alpha's place; alpha > 0 only turns the
+    term on (antmaze; WSRL's cql_autotune_alpha)"""
+    cql_target_gap: Annotated[float, "finite"] = 0.8  # with --cql-lagrange: target of logsumexp - Q(data)
+    cql_multiplier_lr: Positive = 3e-4  # the Lagrange multiplier's Adam rate (WSRL's cql_alpha_lagrange)
     max_target_backup: bool = False
     """TD target: max over cql_n_actions next actions of the min over 2 target members (every paper domain, as
     WSRL's cql_max_target_backup)"""
     critic_shift_alpha: NonNeg = 0.0
-    """alpha_KL of Eq. 3.5: online, the critic loss adds alpha_KL E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .))
-    to the frozen offline critic (0: off)"""
-    critic_shift_actions: PosInt = 10  # fixed uniform actions (from --seed) joining the data action in the softmax
-    offline_ratio: Unit = 0.0  # share of offline transitions in online batches (0: no offline replay, the thesis's)
+    """alpha_KL of Eq. 3.5: online, the critic loss adds alpha_KL E_s KL(softmax_a Q_off(s, .) || softmax_a
+    Q(s, .)) to the frozen offline critic (0: off)"""
+    critic_shift_actions: PosInt = 10  # fixed uniform actions (from --seed) beside the data's in the softmax
+    offline_ratio: Unit = 0.0  # share of offline transitions in online batches (0: no offline replay)
     # PORL SPECIFIC (project choices: the pre-sample stage is as long as ANCHOR's and WSRL's warm-up, so their
     # actors start to move at the same online step; at UTD 4 the new critic takes 4 TD steps per env step to
     # catch up with the pretrained policy; epsilon 0.1 widens the data around its actions)
     presample_steps: NonNegInt = 5_000
-    """pre-sample stage: online env steps in which the new critic alone learns (ANCHOR's and WSRL's warm-up)"""
+    """pre-sample stage: online env steps in which the new critic alone learns (ANCHOR's and WSRL's warm-up)
+    """
     presample_utd: PosInt = 4  # critic TD steps per env step in the pre-sample stage
     epsilon: Unit = 0.1  # pre-sample stage: probability of a uniform random action instead of a policy sample
     keep_temperature: bool = True
-    """online: keep the pretrained entropy temperature, matched to the actor's entropy; --no-keep-temperature resets
-    it to --init-temperature with the critic (project choice: PORL's paper text was not readable here)"""
+    """online: keep the pretrained entropy temperature, matched to the actor's entropy; --no-keep-temperature
+    resets it to --init-temperature with the critic (project choice: PORL's paper text was not readable here)
+    """
 
 
 # Protocol §5 per domain (WSRL's experiments/configs/{cql,sac}_config.py and train_config.py); the warm-up is
 # each method's (Args.warmup_steps); the pointmaze preset is a project choice that is fast on 2 CPU cores.
 PRESETS = {
     "antmaze": dict(offline_steps=1_000_000, online_steps=400_000, batch_size=512, num_critics=10,
-                    critic_hidden=(256, 256, 256, 256), actor_hidden=(256, 256), alpha_off=5.0, cql_n_actions=10,
-                    cql_importance_sample=True, cql_lagrange=True, max_target_backup=True, std_parameterization="uniform",
-                    kernel_scale_final=1e-2, eval_every=5_000, eval_episodes=20, offline_eval_every=100_000,
-                    log_every=5_000, checkpoint_every=50_000),
+                    critic_hidden=(256, 256, 256, 256), actor_hidden=(256, 256), alpha_off=5.0,
+                    cql_n_actions=10, cql_importance_sample=True, cql_lagrange=True, max_target_backup=True,
+                    std_parameterization="uniform", kernel_scale_final=1e-2, eval_every=5_000,
+                    eval_episodes=20, offline_eval_every=100_000, log_every=5_000, checkpoint_every=50_000),
     "adroit": dict(offline_steps=40_000, online_steps=400_000, batch_size=512, num_critics=10,
                    critic_hidden=(512, 512, 512), actor_hidden=(512, 512), alpha_off=1.0, cql_n_actions=10,
-                   cql_importance_sample=True, max_target_backup=True, kernel_scale_final=1e-2, eval_every=5_000,
-                   eval_episodes=20, offline_eval_every=10_000, log_every=5_000, checkpoint_every=50_000),
+                   cql_importance_sample=True, max_target_backup=True, kernel_scale_final=1e-2,
+                   eval_every=5_000, eval_episodes=20, offline_eval_every=10_000, log_every=5_000,
+                   checkpoint_every=50_000),
     "kitchen": dict(offline_steps=250_000, online_steps=400_000, batch_size=512, num_critics=10,
-                    critic_hidden=(512, 512, 512), actor_hidden=(512, 512, 512), alpha_off=5.0, cql_n_actions=10,
-                    cql_importance_sample=False, max_target_backup=True, eval_every=5_000, eval_episodes=20,
-                    offline_eval_every=50_000, log_every=5_000, checkpoint_every=50_000),
+                    critic_hidden=(512, 512, 512), actor_hidden=(512, 512, 512), alpha_off=5.0,
+                    cql_n_actions=10, cql_importance_sample=False, max_target_backup=True, eval_every=5_000,
+                    eval_episodes=20, offline_eval_every=50_000, log_every=5_000, checkpoint_every=50_000),
     "pointmaze": dict(),  # the Args defaults above
 }
 TASK_PRESETS = {  # door-binary: UTD 1 as WSRL's launch_cql_finetune.sh (Table C.1's 16 is ANCHOR's own)
@@ -196,14 +200,14 @@ def preset(env: str) -> Args:
 
 
 # ---- networks ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
-LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's std clip (wsrl/networks/actor_critic_nets.py)
-LAYERNORM_EPS = 1e-6  # flax's LayerNorm (torch's default 1e-5 shifts the small-init last hidden layer's output)
+# Shared: the same, byte for byte, in every file that has it, but for what algos/README.md lists as its own.
+LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's (wsrl/networks/actor_critic_nets.py)
+LAYERNORM_EPS = 1e-6  # flax's (torch's default 1e-5 shifts the small-init last hidden layer's output)
 
 
 def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> None:
-    """WSRL's kernel_scale_final (wsrl/networks/mlp.py): a last hidden layer orthogonal with a small gain and a zero
-    bias; weight [out, in] of an nn.Linear or [M, in, out] of an ensemble (one matrix per member)."""
+    """WSRL's kernel_scale_final (wsrl/networks/mlp.py): a last hidden layer orthogonal with a small gain and
+    a zero bias; weight [out, in] of an nn.Linear or [M, in, out] of an ensemble (one matrix per member)."""
     with torch.no_grad():
         for matrix in weight if weight.dim() == 3 else [weight]:
             nn.init.orthogonal_(matrix, gain=gain)
@@ -212,7 +216,8 @@ def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> 
 
 class Actor(nn.Module):
     """Tanh-squashed Gaussian policy: MLP (LayerNorm unless layernorm=False, ReLU) -> mean and log-std, the
-    log-std a head on the MLP (std_parameterization "exp") or one parameter per action dimension ("uniform")."""
+    log-std a head on the MLP (std_parameterization "exp") or one parameter per action dimension ("uniform")
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], layernorm: bool = True,
                  std_parameterization: str = "exp", kernel_scale_final: float | None = None):
@@ -228,7 +233,8 @@ class Actor(nn.Module):
         self.trunk = nn.Sequential(*layers)
         self.mean = nn.Linear(d, act_dim)
         self.state_dependent_std = std_parameterization == "exp"
-        self.log_std = nn.Linear(d, act_dim) if self.state_dependent_std else nn.Parameter(torch.zeros(act_dim))
+        state_dependent = self.state_dependent_std
+        self.log_std = nn.Linear(d, act_dim) if state_dependent else nn.Parameter(torch.zeros(act_dim))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(obs)
@@ -241,13 +247,14 @@ class Actor(nn.Module):
         return self.sample_from(*self(obs), num_samples)
 
     @staticmethod
-    def sample_from(mean: torch.Tensor, log_std: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample_from(mean: torch.Tensor, log_std: torch.Tensor,
+                    num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if num_samples is not None:
             mean, log_std = (x.unsqueeze(1).expand(-1, num_samples, -1) for x in (mean, log_std))
         # randn of the shape (not randn_like of an expanded tensor): compiled code draws the same numbers
         eps = torch.randn(mean.shape, device=mean.device, dtype=mean.dtype)
         pre_tanh = mean + log_std.exp() * eps
-        # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)) for stability
+        # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)): stable
         log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
         return torch.tanh(pre_tanh), log_prob
@@ -258,10 +265,10 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked weights (one
-    batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless layernorm=False) and ReLU;
-    the output layer is one for all members, as in WSRL, whose ensemblize vmaps only the hidden MLP and whose
-    Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
+    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked
+    weights (one batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless
+    layernorm=False) and ReLU; the output layer is one for all members, as in WSRL, whose ensemblize vmaps
+    only the hidden MLP and whose Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True,
                  kernel_scale_final: float | None = None):
@@ -272,26 +279,29 @@ class CriticEnsemble(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
             bound = 1.0 / math.sqrt(fan_in)  # the nn.Linear default, per member
-            self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
+            weight = torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)
+            self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
         if kernel_scale_final is not None and hidden:
             small_orthogonal_(self.weights[-1], self.biases[-1], kernel_scale_final)
-        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
-        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
+        normed = [h for h in hidden if layernorm]
+        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in normed])
+        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in normed])
         self.head = nn.Linear(sizes[-1], 1)  # shared by all members
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
-        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N].
+        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N]
 
         detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta).
         """
-        def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the selected members', maybe detached
+        def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the members', maybe detached
             param = param[members] if stacked and members is not None else param
             return param.detach() if detach_params else param
 
         x = torch.cat([obs, action], -1)
-        x = x.unsqueeze(0).expand(self.num_critics if members is None else len(members), *x.shape)  # [M, N, in]
+        num_members = self.num_critics if members is None else len(members)
+        x = x.unsqueeze(0).expand(num_members, *x.shape)  # [M, N, in]
         for k, (weight, bias) in enumerate(zip(self.weights, self.biases)):
             x = torch.baddbmm(use(bias), x, use(weight))  # [M, N, hidden]
             if k < len(self.norm_scales):
@@ -299,11 +309,13 @@ class CriticEnsemble(nn.Module):
                 x = torch.addcmul(use(self.norm_shifts[k]), x, use(self.norm_scales[k])).relu_()
             else:  # a hidden layer without LayerNorm
                 x = x.relu_()
-        return F.linear(x, use(self.head.weight, stacked=False), use(self.head.bias, stacked=False)).squeeze(-1)
+        head_weight, head_bias = use(self.head.weight, stacked=False), use(self.head.bias, stacked=False)
+        return F.linear(x, head_weight, head_bias).squeeze(-1)
 
     def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
                         members: torch.Tensor | None = None) -> torch.Tensor:
-        """Q of the selected members on each state with each of its n actions: obs [B, o], actions [B, n, a] -> [M, B, n]."""
+        """Q of the selected members on each state with each of its n actions: obs [B, o], actions [B, n, a]
+        -> [M, B, n]."""
         batch_size, n, act_dim = actions.shape
         obs = obs.repeat_interleave(n, 0) if n > 1 else obs
         return self(obs, actions.reshape(batch_size * n, act_dim), members).view(-1, batch_size, n)
@@ -315,7 +327,7 @@ class Agent:
     critic: CriticEnsemble
     target_critic: CriticEnsemble
     temperature_param: torch.Tensor  # softplus of it: the entropy temperature (WSRL's GeqLagrangeMultiplier)
-    cql_multiplier_param: torch.Tensor  # softplus of it: the Lagrange multiplier of the CQL gap (--cql-lagrange)
+    cql_multiplier_param: torch.Tensor  # softplus of it: the CQL gap's Lagrange multiplier (--cql-lagrange)
     actor_optimizer: torch.optim.Optimizer
     critic_optimizer: torch.optim.Optimizer
     temperature_optimizer: torch.optim.Optimizer
@@ -324,21 +336,23 @@ class Agent:
     def modules(self) -> dict[str, object]:
         """Everything a checkpoint stores."""
         return {k: getattr(self, k) for k in (
-            "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer", "temperature_optimizer",
+            "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer",
+            "temperature_optimizer",
             "multiplier_optimizer")}
 
 
 def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
     actor = Actor(obs_dim, act_dim, args.actor_hidden, args.actor_layernorm, args.std_parameterization,
                   args.kernel_scale_final).to(device)
-    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics, args.critic_layernorm,
-                                            kernel_scale_final=args.kernel_scale_final).to(device)
-                             for _ in range(2))
+    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics,
+                                            args.critic_layernorm, kernel_scale_final=args.kernel_scale_final)
+                             .to(device) for _ in range(2))
     target_critic.load_state_dict(critic.state_dict())
     target_critic.requires_grad_(False)
-    # softplus^-1 of the initial values: WSRL's temperature_init and cql_alpha_lagrange_init 1.0 under its softplus
-    # parameterisation of both (wsrl/networks/lagrange.py)
-    temperature_param = torch.tensor(math.log(math.expm1(args.init_temperature)), device=device, requires_grad=True)
+    # softplus^-1 of the initial values: WSRL's temperature_init and cql_alpha_lagrange_init 1.0 under its
+    # softplus parameterisation of both (wsrl/networks/lagrange.py)
+    temperature_param = torch.tensor(math.log(math.expm1(args.init_temperature)), device=device,
+                                     requires_grad=True)
     cql_multiplier_param = torch.tensor(math.log(math.e - 1.0), device=device, requires_grad=True)
     # a CUDA graph replays the optimiser step too: Adam must then keep its step count on the device
     capturable = device.type == "cuda" and args.compile and args.compile_mode == "reduce-overhead"
@@ -352,25 +366,26 @@ def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> 
 
 
 # ---- algorithm ----
-# The method: its losses and update steps (CQL's here are shared by the CQL family; algos/README.md).
-# An update follows WSRL's (wsrl/agents/sac.py, cql.py, common/common.py): each loss draws its own random numbers
-# and every gradient is taken at the parameters before the update; online at --utd > 1, one batch of utd minibatches
-# takes utd critic steps, then actor, temperature and multiplier take one step on the whole batch.
+# The method: its losses and update steps (CQL's here are shared by the CQL family; algos/README.md). An
+# update follows WSRL's (wsrl/agents/sac.py, cql.py, common/common.py): each loss draws its own random numbers
+# and every gradient is taken at the parameters before the update; online at --utd > 1, one batch of utd
+# minibatches takes utd critic steps, then actor, temperature and multiplier take one step on the whole batch.
 def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
-    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None (all
-    members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
+    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None
+    (all members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
     return torch.randint(num_critics, (k,), device=device) if k < num_critics else None
 
 
 def backup_actions(args: Args) -> int:
-    """Policy samples per next state in the TD target and the temperature's entropy estimate: cql_n_actions with the
-    max-target backup, else one (WSRL's _compute_next_actions)."""
+    """Policy samples per next state in the TD target and the temperature's entropy estimate: cql_n_actions
+    with the max-target backup, else one (WSRL's _compute_next_actions)."""
     return args.cql_n_actions if args.max_target_backup else 1
 
 
 def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, args: Args) -> torch.Tensor:
-    """Squared TD error of every member (q_data [E, B]) against r + gamma (1 - d) min over 2 random target members, at
-    policy samples of its own at s' (the max over them: the max-target backup). No entropy in the target (protocol §5)."""
+    """Squared TD error of every member (q_data [E, B]) against r + gamma (1 - d) min over 2 random target
+    members, at policy samples of its own at s' (the max over them: the max-target backup). No entropy in the
+    target (protocol §5)."""
     with torch.no_grad():
         next_actions = agent.actor.sample(batch["next_obs"], backup_actions(args))[0]  # [B, n, A]
         members = random_members(args.num_critics, 2, q_data.device)
@@ -382,10 +397,11 @@ def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, 
 
 def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor,
             args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Per-member CQL gap logsumexp_a Q(s, a) - Q(s, a_data) on 2 random members: [2] (Eq. 2.1), and what to log of it.
+    """Per-member CQL gap logsumexp_a Q(s, a) - Q(s, a_data) on 2 random members: [2] (Eq. 2.1), and what to
+    log of it.
 
-    The logsumexp runs over n uniform actions and n policy samples at s and at s' each, all drawn here; only the 2
-    drawn members are evaluated on them. q_data [E, B].
+    The logsumexp runs over n uniform actions and n policy samples at s and at s' each, all drawn here; only
+    the 2 drawn members are evaluated on them. q_data [E, B].
     """
     obs, (batch_size, act_dim), n = batch["obs"], batch["actions"].shape, args.cql_n_actions
     uniform = torch.rand(batch_size, n, act_dim, device=obs.device) * 2 - 1
@@ -393,11 +409,13 @@ def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor,
         current_actions, current_log_probs = agent.actor.sample(obs, n)  # [B, n, A], [B, n]
         next_actions, next_log_probs = agent.actor.sample(batch["next_obs"], n)
     members = random_members(args.num_critics, 2, obs.device)
-    q = agent.critic.forward_actions(obs, torch.cat([uniform, current_actions, next_actions], 1), members)  # [2, B, 3n]
+    # [2, B, 3n]
+    q = agent.critic.forward_actions(obs, torch.cat([uniform, current_actions, next_actions], 1), members)
     q_uniform, q_current, q_next = q.split(n, -1)  # each [2, B, n]
     q_data_members = q_data if members is None else q_data[members]  # [2, B]
     if args.cql_importance_sample:  # divide by each sample's density: uniform 0.5^A, the policy's pi(a|s)
-        logits = torch.cat([q_uniform + act_dim * math.log(2.0), q_current - current_log_probs, q_next - next_log_probs], -1)
+        logits = torch.cat([q_uniform + act_dim * math.log(2.0), q_current - current_log_probs,
+                            q_next - next_log_probs], -1)
     else:  # Q(s, a_data) joins, less log(3n + 1) (WSRL's): a mean of the exponentials rather than their sum
         logits = torch.cat([q_uniform, q_current, q_next, q_data_members.unsqueeze(-1)], -1)
         logits = logits - math.log(3 * n + 1) * args.cql_temperature
@@ -406,47 +424,52 @@ def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor,
 
 
 def cql_penalty(agent: Agent, gap: torch.Tensor, cql_alpha: float, args: Args) -> torch.Tensor:
-    """alpha * the gap's mean over the drawn members, as WSRL's (wsrl/agents/cql.py, critic_loss_fn): against the TD
-    loss's mean over all members, at 10 critics each drawn member's gap weighs 5 alpha times its TD error. With
-    --cql-lagrange the multiplier lambda takes alpha's place (WSRL's cql_autotune_alpha): lambda (gap - target)."""
+    """alpha * the gap's mean over the drawn members, as WSRL's (wsrl/agents/cql.py, critic_loss_fn): against
+    the TD loss's mean over all members, at 10 critics each drawn member's gap weighs 5 alpha times its TD
+    error. With --cql-lagrange the multiplier lambda takes alpha's place (WSRL's cql_autotune_alpha): lambda
+    (gap - target)."""
     if not args.cql_lagrange:
         return cql_alpha * gap.mean()
     return F.softplus(agent.cql_multiplier_param).detach() * (gap - args.cql_target_gap).mean()
 
 
 def multiplier_loss(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> torch.Tensor:
-    """The loss of the CQL multiplier lambda (--cql-lagrange), WSRL's cql_alpha_loss_fn: -lambda (gap - target), the gap
-    one of its own draws and without gradient; it raises lambda while the gap exceeds the target."""
+    """The loss of the CQL multiplier lambda (--cql-lagrange), WSRL's cql_alpha_loss_fn: -lambda (gap -
+    target), the gap one of its own draws and without gradient; it raises lambda while the gap exceeds the
+    target."""
     with torch.no_grad():
         gap = cql_gap(agent, batch, agent.critic(batch["obs"], batch["actions"]), args)[0]
     return -F.softplus(agent.cql_multiplier_param) * (gap.mean() - args.cql_target_gap)
 
 
-def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor,
-                    fixed_actions: torch.Tensor) -> torch.Tensor:
+def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor,
+                    actions: torch.Tensor, fixed_actions: torch.Tensor) -> torch.Tensor:
     """E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .)) (thesis Eq. 3.5), gradients into Q only.
 
     The softmax runs over each state's data action and the K fixed actions; Q and Q_off are the ensemble
     means. obs [B, o], actions [B, A], fixed_actions [K, A].
     """
     batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
-    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)  # [B, K+1, A]
+    # [B, K+1, A]
+    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)
     with torch.no_grad():
         log_p = F.log_softmax(offline_critic.forward_actions(obs, candidates).mean(0), -1)  # [B, K+1]
     log_q = F.log_softmax(critic.forward_actions(obs, candidates).mean(0), -1)
     return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
 
 
-def actor_loss(agent: Agent, obs: torch.Tensor, temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
-    """SAC actor loss against the min over all members; also the log-probs [B] and what else to log (nothing)."""
+def actor_loss(agent: Agent, obs: torch.Tensor,
+               temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """SAC actor loss against the min over all members; also the log-probs [B] and what else to log (none)."""
     actions, log_prob = agent.actor.sample(obs)
     q = agent.critic(obs, actions, detach_params=True).min(0).values  # [B]
     return (temperature * log_prob - q).mean(), log_prob, {}
 
 
-def temperature_loss(agent: Agent, next_obs: torch.Tensor, num_samples: int, target_entropy: float) -> torch.Tensor:
-    """WSRL's temperature_loss_fn: softplus(param) (H - target entropy), H estimated from policy samples of its own
-    at s' (as many per state as the TD target takes)."""
+def temperature_loss(agent: Agent, next_obs: torch.Tensor, num_samples: int,
+                     target_entropy: float) -> torch.Tensor:
+    """WSRL's temperature_loss_fn: softplus(param) (H - target entropy), H estimated from policy samples of
+    its own at s' (as many per state as the TD target takes)."""
     with torch.no_grad():
         log_prob = agent.actor.sample(next_obs, num_samples)[1]  # [B, n]
     return F.softplus(agent.temperature_param) * (-log_prob.mean() - target_entropy)
@@ -454,8 +477,8 @@ def temperature_loss(agent: Agent, next_obs: torch.Tensor, num_samples: int, tar
 
 def critic_objective(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
                      critic_shift: tuple | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The critic's loss: TD, the CQL penalty (cql_alpha > 0) and Eq. 3.5's penalty (critic_shift: (Q_off, fixed
-    actions), online with --critic-shift-alpha > 0); also its parts, detached."""
+    """The critic's loss: TD, the CQL penalty (cql_alpha > 0) and Eq. 3.5's penalty (critic_shift: (Q_off,
+    fixed actions), online with --critic-shift-alpha > 0); also its parts, detached."""
     q_data = agent.critic(batch["obs"], batch["actions"])  # [E, B]
     critic_td = td_loss(agent, batch, q_data, args)
     gap = penalty = shift = torch.zeros((), device=q_data.device)
@@ -464,20 +487,23 @@ def critic_objective(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: fl
         gap, gap_logs = cql_gap(agent, batch, q_data, args)
         penalty = cql_penalty(agent, gap, cql_alpha, args)
     if critic_shift is not None:
-        shift = critic_shift_kl(agent.critic, critic_shift[0], batch["obs"], batch["actions"], critic_shift[1])
+        shift = critic_shift_kl(agent.critic, critic_shift[0], batch["obs"], batch["actions"],
+                                critic_shift[1])
     return critic_td + penalty + args.critic_shift_alpha * shift, {
-        "losses/critic_td": critic_td.detach(), "losses/cql_gap": gap.detach().mean(), "losses/cql_penalty": penalty.detach(),
-        "losses/critic_shift": shift.detach(), "losses/q_data": q_data.detach().mean(), **gap_logs}
+        "losses/critic_td": critic_td.detach(), "losses/cql_gap": gap.detach().mean(),
+        "losses/cql_penalty": penalty.detach(), "losses/critic_shift": shift.detach(),
+        "losses/q_data": q_data.detach().mean(), **gap_logs}
 
 
 def actor_objective(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
                     **actor_terms) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The losses of actor, temperature and (with --cql-lagrange and the CQL term on) CQL multiplier, summed: each
-    reaches its own parameters only (the actor's sees critic and temperature detached, the others the actor's samples
-    without gradient). actor_terms: the method's own terms of the actor loss."""
+    """The losses of actor, temperature and (with --cql-lagrange and the CQL term on) CQL multiplier, summed:
+    each reaches its own parameters only (the actor's sees critic and temperature detached, the others the
+    actor's samples without gradient). actor_terms: the method's own terms of the actor loss."""
     temperature = F.softplus(agent.temperature_param).detach()
     policy_loss, log_prob, logs = actor_loss(agent, batch["obs"], temperature, **actor_terms)
-    alpha_loss = temperature_loss(agent, batch["next_obs"], backup_actions(args), -float(batch["actions"].shape[-1]))
+    alpha_loss = temperature_loss(agent, batch["next_obs"], backup_actions(args),
+                                  -float(batch["actions"].shape[-1]))
     total = policy_loss + alpha_loss
     if args.cql_lagrange and cql_alpha > 0:
         total = total + multiplier_loss(agent, batch, args)
@@ -487,8 +513,9 @@ def actor_objective(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: flo
 
 def optimizer_step(loss: torch.Tensor, optimizers: list[torch.optim.Optimizer],
                    idle: tuple[torch.optim.Optimizer, ...] = ()) -> None:
-    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's agent
-    does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves them."""
+    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's
+    agent does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves
+    them."""
     for optimizer in (*optimizers, *idle):
         optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -508,19 +535,21 @@ def soft_update(agent: Agent, tau: float) -> None:
 
 def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
                 critic_shift: tuple | None = None, **actor_terms) -> dict[str, torch.Tensor]:
-    """One update of every network, as WSRL's update: all losses at the parameters before it (the actor's loss sees
-    the critic before its step), then the target's soft update. Returns detached losses (no host sync)."""
+    """One update of every network, as WSRL's update: all losses at the parameters before it (the actor's loss
+    sees the critic before its step), then the target's soft update. Returns detached losses (no host sync)"""
     critic_loss, critic_logs = critic_objective(agent, batch, cql_alpha, args, critic_shift)
     others_loss, others_logs = actor_objective(agent, batch, cql_alpha, args, **actor_terms)
-    optimizer_step(critic_loss + others_loss, [agent.critic_optimizer, agent.actor_optimizer, agent.temperature_optimizer,
-                                               agent.multiplier_optimizer])
+    optimizer_step(critic_loss + others_loss, [agent.critic_optimizer, agent.actor_optimizer,
+                                               agent.temperature_optimizer, agent.multiplier_optimizer])
     soft_update(agent, args.tau)
     return {**critic_logs, **others_logs}
 
 
 def critic_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
-                critic_shift: tuple | None = None, idle: tuple[torch.optim.Optimizer, ...] = ()) -> dict[str, torch.Tensor]:
-    """An update of the critic alone and the target's soft update (idle: optimizers that step on zero gradients)."""
+                critic_shift: tuple | None = None,
+                idle: tuple[torch.optim.Optimizer, ...] = ()) -> dict[str, torch.Tensor]:
+    """An update of the critic alone and the target's soft update (idle: optimizers that step on zero
+    gradients)."""
     critic_loss, logs = critic_objective(agent, batch, cql_alpha, args, critic_shift)
     optimizer_step(critic_loss, [agent.critic_optimizer], idle)
     soft_update(agent, args.tau)
@@ -529,22 +558,24 @@ def critic_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, 
 
 def high_utd_update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
                          critic_shift: tuple | None = None, **actor_terms) -> dict[str, torch.Tensor]:
-    """One online env step at --utd > 1, as WSRL's update_high_utd: the batch [utd * b] in utd disjoint minibatches,
-    each a critic step (each sees the last one's critic), then one step of actor, temperature and multiplier on the
-    whole batch, without a target update. As in WSRL, the optimizers a step leaves out step on zero gradients.
-    Returns detached losses, the critic's averaged over the minibatches."""
-    minibatches = {name: column.view(args.utd, -1, *column.shape[1:]) for name, column in batch.items()}  # [utd, b]
+    """One online env step at --utd > 1, as WSRL's update_high_utd: the batch [utd * b] in utd disjoint
+    minibatches, each a critic step (each sees the last one's critic), then one step of actor, temperature and
+    multiplier on the whole batch, without a target update. As in WSRL, the optimizers a step leaves out step
+    on zero gradients. Returns detached losses, the critic's averaged over the minibatches."""
+    # [utd, b]
+    minibatches = {name: column.view(args.utd, -1, *column.shape[1:]) for name, column in batch.items()}
     others = (agent.actor_optimizer, agent.temperature_optimizer, agent.multiplier_optimizer)
-    critic_logs = [critic_step(agent, {name: column[k] for name, column in minibatches.items()}, cql_alpha, args,
-                               critic_shift, others) for k in range(args.utd)]
+    critic_logs = [critic_step(agent, {name: column[k] for name, column in minibatches.items()}, cql_alpha,
+                               args, critic_shift, others) for k in range(args.utd)]
     others_loss, others_logs = actor_objective(agent, batch, cql_alpha, args, **actor_terms)
     optimizer_step(others_loss, list(others), (agent.critic_optimizer,))
-    return {**{k: torch.stack([logs[k] for logs in critic_logs]).mean() for k in critic_logs[0]}, **others_logs}
+    return {**{k: torch.stack([logs[k] for logs in critic_logs]).mean() for k in critic_logs[0]},
+            **others_logs}
 
 
 def keep_only_the_actor(agent: Agent, args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
-    """PORL's online start: a new agent (random critics and targets, fresh optimisers) holding the pretrained actor's
-    weights and, with --keep-temperature, the pretrained temperature (else --init-temperature)."""
+    """PORL's online start: a new agent (random critics and targets, fresh optimisers) holding the pretrained
+    actor's weights and, with --keep-temperature, the pretrained temperature (else --init-temperature)."""
     fresh = make_agent(args, obs_dim, act_dim, device)
     fresh.actor.load_state_dict(agent.actor.state_dict())
     if args.keep_temperature:
@@ -563,9 +594,9 @@ def explore_action(actor: Actor, obs: np.ndarray, epsilon: float, device: torch.
 
 
 # ---- replay and evaluation ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
+# Shared: the same, byte for byte, in every file that has it, but for what algos/README.md lists as its own.
 class ReplayBuffer:
-    """Transitions as preallocated tensors on the device, one per column; batches are drawn with torch.randint."""
+    """Transitions as preallocated tensors on the device, one per column; batches drawn with torch.randint."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
         self.columns = {"obs": torch.zeros(capacity, obs_dim, device=device),
@@ -576,7 +607,8 @@ class ReplayBuffer:
         self.size = 0
 
     @classmethod
-    def from_offline(cls, offline: data.OfflineData, device: torch.device, **extra: np.ndarray) -> "ReplayBuffer":
+    def from_offline(cls, offline: data.OfflineData, device: torch.device,
+                     **extra: np.ndarray) -> "ReplayBuffer":
         """The offline dataset as a buffer; extra: more per-transition columns of the same length."""
         buffer = cls(len(offline), offline.observations.shape[1], offline.actions.shape[1], device)
         arrays = {"obs": offline.observations, "actions": offline.actions, "rewards": offline.rewards,
@@ -596,7 +628,8 @@ class ReplayBuffer:
         return {name: column[idx] for name, column in self.columns.items()}
 
     def state_dict(self) -> dict:
-        return {"size": self.size, **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
+        return {"size": self.size,
+                **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         self.size = state["size"]
@@ -625,7 +658,8 @@ def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int
     the same results (the actor is asked for one env's action at a time either way)."""
 
     def policy(obs: np.ndarray) -> np.ndarray:
-        return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0].cpu().numpy()
+        action = actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0]
+        return action.cpu().numpy()
 
     seeds = [EVAL_SEED + k for k in range(episodes)] if seeds is None else seeds
     results = env.run_episodes(policy, seeds)  # [(success, return)]
@@ -634,19 +668,20 @@ def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int
 
 def evaluations(args: Args, actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, phase: str, step: int,
                 device: torch.device) -> tuple[float, float, float, float]:
-    """One evaluation under --eval-starts: (success, return) on the fixed starts, then on fresh ones, NaN for a kind
-    not played. The fresh starts are new at every evaluation, as WSRL's eval env, seeded once per run, draws them;
-    here each episode's reset seed comes from a stream of their own keyed by (--seed, phase, step), so that a
-    resumed run plays the same episodes and nothing of training's random streams is drawn."""
-    fixed = evaluate(actor, env, args.eval_episodes, device) if args.eval_starts != "fresh" else (math.nan, math.nan)
+    """One evaluation under --eval-starts: (success, return) on the fixed starts, then on fresh ones, NaN for
+    a kind not played. The fresh starts are new at every evaluation, as WSRL's eval env, seeded once per run,
+    draws them; here each episode's reset seed comes from a stream of their own keyed by (--seed, phase,
+    step), so that a resumed run plays the same episodes and nothing of training's random streams is drawn."""
+    episodes = args.eval_episodes
+    fixed = (math.nan, math.nan) if args.eval_starts == "fresh" else evaluate(actor, env, episodes, device)
     if args.eval_starts == "fixed":
         return (*fixed, math.nan, math.nan)
     stream = np.random.SeedSequence([FRESH_EVAL_SEED, args.seed, int(phase == "online"), step])
-    return (*fixed, *evaluate(actor, env, args.eval_episodes, device, stream.generate_state(args.eval_episodes).tolist()))
+    return (*fixed, *evaluate(actor, env, episodes, device, stream.generate_state(episodes).tolist()))
 
 
 def policy_action(actor: Actor, obs: np.ndarray, device: torch.device) -> np.ndarray:
-    """A sample of the policy in one observation, for the env (which needs it on the host: one sync per step)."""
+    """The policy's deterministic action in one observation, for the env (on the host: one sync per step)."""
     return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
 
 
@@ -656,7 +691,8 @@ def episode_seed(args: Args, episode: int) -> int:
 
 
 def load_offline_data(args: Args) -> data.OfflineData:
-    """The task's offline dataset (or --dataset), a missing or malformed one refused in one line that says how to fix it."""
+    """The task's offline dataset (or --dataset), a missing or malformed one refused in one line that says how
+    to fix it."""
     try:
         return data.load_dataset(args.env, args.dataset)
     except data.DatasetError as e:
@@ -664,11 +700,13 @@ def load_offline_data(args: Args) -> data.OfflineData:
 
 
 def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused in one line."""
+    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused
+    in one line."""
     maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
     try:
-        return (data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(
-            args.env, layout, args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads()), **maze))
+        workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
+        return (data.make_env(args.env, layout, train=True, **maze),
+                data.make_eval_env(args.env, layout, workers, **maze))
     except ValueError as e:
         refuse(f"--maze-start / --maze-goal: {e}")
 
@@ -682,19 +720,19 @@ def main(args: Args) -> Path:
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
-    # task and data (an --load-offline checkpoint is read first: a wrong file is refused before the dataset loads)
-    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM) if args.load_offline else None
+    # task and data (a --load-offline checkpoint is read first: a wrong file is refused before the data loads)
+    offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM)  # None without one
     offline = load_offline_data(args)
     env, eval_env = make_envs(args, offline.layout)
     obs_dim, act_dim = env.observation_dim, env.action_dim
     offline_buffer = ReplayBuffer.from_offline(offline, device)
-    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, act {act_dim}, "
-          f"device {device}, run dir {run_dir}", flush=True)
+    print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, "
+          f"act {act_dim}, device {device}, run dir {run_dir}", flush=True)
 
     # agent, and the run's state: new, from --load-offline, or where --resume left off
     agent = make_agent(args, obs_dim, act_dim, device)
     update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
-    # online at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
+    # online at --utd > 1, WSRL's high-UTD update: a critic step per minibatch, then one actor step
     online_update = update if args.utd == 1 else (
         torch.compile(high_utd_update_step, mode=args.compile_mode) if args.compile else high_utd_update_step)
     # the pre-sample stage: critic steps alone, actor and temperature frozen
@@ -708,8 +746,9 @@ def main(args: Args) -> Path:
     guard = FiniteGuard(run_dir, state["phase"], state["step"])
     stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
 
-    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
-        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
+    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (agent)
+        # seconds trained, over every process of the run (Table C.2)
+        state["train_time"] = logger.train_time()
         save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
 
     # offline phase: CQL on the dataset
@@ -722,12 +761,15 @@ def main(args: Args) -> Path:
             if step % args.log_every == 0 or step == args.offline_steps:
                 guard.check("offline", step)
                 logger.scalars(losses, step)
-                logger.progress("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
+                logger.progress("offline", step, args.offline_steps, step - last_log, 0,
+                                args.offline_steps - step)
                 last_log = step
             else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
-                logger.tick("offline", step, args.offline_steps, step - last_log, 0, args.offline_steps - step)
+                logger.tick("offline", step, args.offline_steps, step - last_log, 0,
+                            args.offline_steps - step)
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
-                logger.eval("offline", step, *evaluations(args, agent.actor, eval_env, "offline", step, device))
+                logger.eval("offline", step,
+                            *evaluations(args, agent.actor, eval_env, "offline", step, device))
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
                 save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
             if step % args.checkpoint_every == 0 and step < args.offline_steps:
@@ -761,21 +803,23 @@ def main(args: Args) -> Path:
         action = behaviour_action(step, obs) if next_action is None else next_action
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # time-limit ends are not terminal: they are bootstrapped
-        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
+        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs,
+                          terminals=float(terminated))
         obs = next_obs
         state["step"] = step = step + 1
-        # --act-before-update: the next action before this step's update, so that on a GPU the env step overlaps it
+        # --act-before-update: the next action before this step's update (on a GPU the env step overlaps it)
         next_action = (behaviour_action(step, obs) if args.act_before_update and step < args.online_steps
                        and not (terminated or truncated) else None)
         utd = args.presample_utd if presampling else args.utd
         # no update before the buffer holds a batch, as the other files
-        if presampling and online_buffer.size >= args.batch_size:  # the new critic alone, on batches of their own
+        if presampling and online_buffer.size >= args.batch_size:  # the new critic alone, on its own batches
             for _ in range(utd):
                 batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
-                losses = diagnosed(diagnostics, presample_update, agent, batch, args.alpha_on, args, critic_shift)
+                losses = diagnosed(diagnostics, presample_update, agent, batch, args.alpha_on, args,
+                                   critic_shift)
                 guard.update(losses, "online", step)
             updates_since_log += utd
-        elif not presampling and online_buffer.size >= args.batch_size * utd:  # SAC, one batch of utd minibatches
+        elif not presampling and online_buffer.size >= args.batch_size * utd:  # SAC: utd minibatches
             batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * utd, args.offline_ratio)
             losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
             guard.update(losses, "online", step)
@@ -799,7 +843,8 @@ def main(args: Args) -> Path:
                 save("checkpoint.pt")
             stop.at_safe_point(save, run_dir, "online", step)
             obs = env.reset(seed=episode_seed(args, state["episode"]))
-    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
+    logger.eval("online", state["step"],
+                *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
     save("final.pt")
     state["finished"] = True
     save("checkpoint.pt")
@@ -1278,8 +1323,10 @@ def non_finite_tensors(tree, name: str = "") -> list[str]:
     return [name] if torch.is_tensor(tree) and tree.is_floating_point() and not torch.isfinite(tree).all() else []
 
 
-def load_offline_checkpoint(path: str, starts_from: tuple[str, ...]) -> dict:
+def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> dict | None:
     """An offline.pt of a pretraining this file can start from (starts_from: the algorithm files that wrote it)."""
+    if not path:
+        return None
     checkpoint = read_checkpoint(path, "--load-offline")
     if "architecture" not in checkpoint:
         refuse(f"--load-offline {path}: not an offline checkpoint of algos/ (no 'architecture' entry)")

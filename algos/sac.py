@@ -32,10 +32,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, NoReturn, Optional
 
-# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a run
-# alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by side must
-# not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy; sweep.py does
-# it, and sets PASSIVE where its runs would share cores). A value the user set wins.
+# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a
+# run alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by
+# side must not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy;
+# sweep.py does it, and sets PASSIVE where its runs would share cores). A value the user set wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")
 
 import numpy as np  # noqa: E402
@@ -63,28 +63,30 @@ class Args:
     # GENERAL
     env: str = "pointmaze-umaze"  # task name; `python algos/data.py` lists the 12 tasks
     seed: NonNegInt = 0  # seed of torch, the batches and the env resets
-    run_dir: Optional[str] = None  # where the run writes its files; default runs/{env}__{algo}__s{seed}__{time}
+    run_dir: Optional[str] = None  # where the run writes; default runs/{env}__{algo}__s{seed}__{time}
     resume: Optional[str] = None
-    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only --online-steps
-    (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project may differ from it"""
-    overwrite: bool = False  # with --run-dir: replace a run's files (else a --run-dir that holds files is refused)
+    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only
+    --online-steps (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project
+    may differ from it"""
+    overwrite: bool = False  # with --run-dir: replace a run's files (a --run-dir holding files is refused)
     device: str = "auto"  # torch device; auto picks cuda when available
     compile: bool = False  # torch.compile the update step
-    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"  # reduce-overhead: a CUDA graph
-    act_before_update: bool = False  # online: act before the update, so that on a GPU the env step overlaps it
-    threads: NonNegInt = 0  # CPU threads of torch (0: one per core); for N runs side by side on C cores give each C / N
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune"] = "default"  # reduce-overhead: graphs
+    act_before_update: bool = False  # online: act before the update (on a GPU the env step overlaps it)
+    threads: NonNegInt = 0  # torch's CPU threads (0: one per core); N runs on C cores side by side: C / N
     track: bool = False  # also log to Weights & Biases (needs `pip install wandb`)
     wandb_project: str = "anchor-o2o"  # W&B project, with --track
-    maze_start: Optional[tuple[NonNegInt, NonNegInt]] = None  # maze start cell (row, column); default the task's
-    maze_goal: Optional[tuple[NonNegInt, NonNegInt]] = None  # (row, column) of the maze's goal cell; default the task's
+    maze_start: Optional[tuple[NonNegInt, NonNegInt]] = None  # start cell (row, column); default the task's
+    maze_goal: Optional[tuple[NonNegInt, NonNegInt]] = None  # goal cell (row, column); default the task's
     # TRAINING
     online_steps: NonNegInt = 15_000  # online env steps (the warm-up included; 0: the offline phase only)
     batch_size: PosInt = 256  # transitions per gradient step
     utd: PosInt = 1
-    """critic steps per online env step (update-to-data ratio); above 1 as WSRL's update_high_utd: one batch of utd x
-    --batch-size split into utd minibatches, a critic step on each, then one actor step on the whole batch"""
+    """critic steps per online env step (update-to-data ratio); above 1 as WSRL's update_high_utd: one batch
+    of utd x --batch-size split into utd minibatches, a critic step on each, then one actor step on all"""
     warmup_steps: NonNegInt = 5_000
-    """online steps of uniform random actions before the first update (SAC's random warm-up; as long as ANCHOR's)"""
+    """online steps of uniform random actions before the first update (SAC's random warm-up; as long as
+    ANCHOR's)"""
     gamma: Unit = 0.99  # discount
     tau: Annotated[float, "in (0, 1]"] = 0.005  # target network soft-update rate
     actor_lr: Positive = 1e-4  # actor Adam learning rate
@@ -98,52 +100,54 @@ class Args:
     critic_layernorm: bool = True  # LayerNorm in the critic's hidden layers (thesis Fig. 3.3: without)
     actor_layernorm: bool = True  # LayerNorm in the actor's hidden layers (thesis Fig. 3.3: without)
     std_parameterization: Literal["exp", "uniform"] = "exp"
-    """policy std: exp, a state-dependent log-std head; uniform, one learned log-std per action dimension (WSRL:
-    antmaze and IQL uniform, adroit and kitchen exp); either way clipped to [1e-5, 10] as WSRL's"""
+    """policy std: exp, a state-dependent log-std head; uniform, one learned log-std per action dimension
+    (WSRL: antmaze and IQL uniform, adroit and kitchen exp); either way clipped to [1e-5, 10] as WSRL's"""
     kernel_scale_final: Optional[Positive] = None
-    """initial gain of the last hidden layer of actor and critics: orthogonal, zero bias (WSRL's kernel_scale_final:
-    1e-2 on antmaze and adroit, unset on kitchen); None: PyTorch's default initialisation"""
+    """initial gain of the last hidden layer of actor and critics: orthogonal, zero bias (WSRL's
+    kernel_scale_final: 1e-2 on antmaze and adroit, unset on kitchen); None: PyTorch's default init"""
     # LOGGING
     eval_every: PosInt = 2_500  # online env steps between evaluations (and one at online step 0)
     eval_episodes: PosInt = 10  # episodes per evaluation (deterministic actions, separate eval env)
     eval_starts: Literal["fixed", "fresh", "both"] = "fixed"
-    """start states of the evaluation episodes: fixed, the same ones at every evaluation (this project's bed); fresh,
-    new ones at every evaluation, as WSRL's one eval env seeded once per run (the thesis's protocol); both: each
-    evaluation plays both (evals.csv: success_rate and fresh_success_rate). Training is the same with any value"""
+    """start states of the evaluation episodes: fixed, the same ones at every evaluation (this project's bed);
+    fresh, new ones at every evaluation, as WSRL's one eval env seeded once per run (the thesis's protocol);
+    both: each evaluation plays both (evals.csv: fresh_success_rate too). Training is the same with any"""
     eval_envs: NonNegInt = 0
-    """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free, at
-    most --eval-episodes; 1: one after the other in this process); the results are the same"""
+    """evaluation episodes played at once in worker processes (0: one per core the run's threads leave free,
+    at most --eval-episodes; 1: one after the other in this process); the results are the same"""
     log_every: PosInt = 1_000  # steps between TensorBoard scalars and the progress line
     checkpoint_every: PosInt = 5_000  # steps between resumable checkpoints (online: at the next episode end)
     diagnostics: bool = False
-    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every --log-every
-    steps to diagnostics.csv, and keep actor and critic snapshots for SQOR / SQOG (plots/diagnostics.py)"""
-    snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots (diagnostics/step_{t}.pt)
-    snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the thesis's 30K)
+    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every
+    --log-every steps to diagnostics.csv; keep actor and critic snapshots for SQOR / SQOG (plots/)"""
+    snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots diagnostics/step_t.pt
+    snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the 30K)
     # SAC SPECIFIC
     max_target_backup: bool = False
-    """TD target: max over --backup-n-actions next actions of the min over 2 target members (antmaze, as WSRL's
-    antmaze_wsrl config; adroit and kitchen one next action)"""
+    """TD target: max over --backup-n-actions next actions of the min over 2 target members (antmaze, as
+    WSRL's antmaze_wsrl config; adroit and kitchen one next action)"""
     backup_n_actions: PosInt = 10  # next actions per state with --max-target-backup (WSRL's n_actions)
 
 
-# Protocol §5 per domain, as the CQL family's less what SAC has no use for (the offline phase, the CQL term), so that
-# SAC runs on the same architecture and schedule; the pointmaze preset is a project choice that is fast on 2 CPU cores.
+# Protocol §5 per domain, as the CQL family's less what SAC has no use for (the offline phase, the CQL term),
+# so that SAC runs on the same architecture and schedule; the pointmaze preset is a project choice that is
+# fast on 2 CPU cores.
 PRESETS = {
     "antmaze": dict(online_steps=400_000, batch_size=512, num_critics=10, critic_hidden=(256, 256, 256, 256),
                     actor_hidden=(256, 256), std_parameterization="uniform", kernel_scale_final=1e-2,
                     max_target_backup=True, eval_every=5_000,
                     eval_episodes=20, log_every=5_000, checkpoint_every=50_000),
     "adroit": dict(online_steps=400_000, batch_size=512, num_critics=10, critic_hidden=(512, 512, 512),
-                   actor_hidden=(512, 512), kernel_scale_final=1e-2, eval_every=5_000, eval_episodes=20, log_every=5_000,
-                   checkpoint_every=50_000),
+                   actor_hidden=(512, 512), kernel_scale_final=1e-2, eval_every=5_000, eval_episodes=20,
+                   log_every=5_000, checkpoint_every=50_000),
     "kitchen": dict(online_steps=400_000, batch_size=512, num_critics=10, critic_hidden=(512, 512, 512),
                     actor_hidden=(512, 512, 512), eval_every=5_000, eval_episodes=20, log_every=5_000,
                     checkpoint_every=50_000),
     "pointmaze": dict(),  # the Args defaults above
 }
-TASK_PRESETS = {  # door-binary: UTD 1, finetune.py's default (WSRL has no SAC launcher; Table C.1's 16 is ANCHOR's)
-    "pointmaze-medium": dict(online_steps=12_000, tau=0.005, maze_goal=(4, 4)),  # the CQL family's mid-distance pair
+# door-binary: UTD 1, finetune.py's default (WSRL has no SAC launcher; Table C.1's 16 is ANCHOR's)
+TASK_PRESETS = {
+    "pointmaze-medium": dict(online_steps=12_000, tau=0.005, maze_goal=(4, 4)),  # the CQL family's pair
     "pointmaze-large": dict(online_steps=30_000, tau=0.005),
 }
 
@@ -156,14 +160,14 @@ def preset(env: str) -> Args:
 
 
 # ---- networks ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
-LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's std clip (wsrl/networks/actor_critic_nets.py)
-LAYERNORM_EPS = 1e-6  # flax's LayerNorm (torch's default 1e-5 shifts the small-init last hidden layer's output)
+# Shared: the same, byte for byte, in every file that has it, but for what algos/README.md lists as its own.
+LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's (wsrl/networks/actor_critic_nets.py)
+LAYERNORM_EPS = 1e-6  # flax's (torch's default 1e-5 shifts the small-init last hidden layer's output)
 
 
 def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> None:
-    """WSRL's kernel_scale_final (wsrl/networks/mlp.py): a last hidden layer orthogonal with a small gain and a zero
-    bias; weight [out, in] of an nn.Linear or [M, in, out] of an ensemble (one matrix per member)."""
+    """WSRL's kernel_scale_final (wsrl/networks/mlp.py): a last hidden layer orthogonal with a small gain and
+    a zero bias; weight [out, in] of an nn.Linear or [M, in, out] of an ensemble (one matrix per member)."""
     with torch.no_grad():
         for matrix in weight if weight.dim() == 3 else [weight]:
             nn.init.orthogonal_(matrix, gain=gain)
@@ -172,7 +176,8 @@ def small_orthogonal_(weight: torch.Tensor, bias: torch.Tensor, gain: float) -> 
 
 class Actor(nn.Module):
     """Tanh-squashed Gaussian policy: MLP (LayerNorm unless layernorm=False, ReLU) -> mean and log-std, the
-    log-std a head on the MLP (std_parameterization "exp") or one parameter per action dimension ("uniform")."""
+    log-std a head on the MLP (std_parameterization "exp") or one parameter per action dimension ("uniform")
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], layernorm: bool = True,
                  std_parameterization: str = "exp", kernel_scale_final: float | None = None):
@@ -188,7 +193,8 @@ class Actor(nn.Module):
         self.trunk = nn.Sequential(*layers)
         self.mean = nn.Linear(d, act_dim)
         self.state_dependent_std = std_parameterization == "exp"
-        self.log_std = nn.Linear(d, act_dim) if self.state_dependent_std else nn.Parameter(torch.zeros(act_dim))
+        state_dependent = self.state_dependent_std
+        self.log_std = nn.Linear(d, act_dim) if state_dependent else nn.Parameter(torch.zeros(act_dim))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.trunk(obs)
@@ -201,13 +207,14 @@ class Actor(nn.Module):
         return self.sample_from(*self(obs), num_samples)
 
     @staticmethod
-    def sample_from(mean: torch.Tensor, log_std: torch.Tensor, num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample_from(mean: torch.Tensor, log_std: torch.Tensor,
+                    num_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if num_samples is not None:
             mean, log_std = (x.unsqueeze(1).expand(-1, num_samples, -1) for x in (mean, log_std))
         # randn of the shape (not randn_like of an expanded tensor): compiled code draws the same numbers
         eps = torch.randn(mean.shape, device=mean.device, dtype=mean.dtype)
         pre_tanh = mean + log_std.exp() * eps
-        # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)) for stability
+        # log N(pre_tanh) - log |d tanh / d pre_tanh|, the latter as 2 (log 2 - u - softplus(-2u)): stable
         log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
         return torch.tanh(pre_tanh), log_prob
@@ -218,10 +225,10 @@ class Actor(nn.Module):
 
 
 class CriticEnsemble(nn.Module):
-    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked weights (one
-    batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless layernorm=False) and ReLU;
-    the output layer is one for all members, as in WSRL, whose ensemblize vmaps only the hidden MLP and whose
-    Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
+    """num_critics Q-networks on concat(s, a). The hidden layers are each member's own, held as stacked
+    weights (one batched matmul per layer), each with LayerNorm (a per-member scale and shift, unless
+    layernorm=False) and ReLU; the output layer is one for all members, as in WSRL, whose ensemblize vmaps
+    only the hidden MLP and whose Critic's Dense(1) sits outside it (wsrl/networks/actor_critic_nets.py)."""
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], num_critics: int, layernorm: bool = True,
                  kernel_scale_final: float | None = None):
@@ -232,26 +239,29 @@ class CriticEnsemble(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
             bound = 1.0 / math.sqrt(fan_in)  # the nn.Linear default, per member
-            self.weights.append(nn.Parameter(torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)))
+            weight = torch.empty(num_critics, fan_in, fan_out).uniform_(-bound, bound)
+            self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(torch.empty(num_critics, 1, fan_out).uniform_(-bound, bound)))
         if kernel_scale_final is not None and hidden:
             small_orthogonal_(self.weights[-1], self.biases[-1], kernel_scale_final)
-        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in hidden if layernorm])
-        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in hidden if layernorm])
+        normed = [h for h in hidden if layernorm]
+        self.norm_scales = nn.ParameterList([nn.Parameter(torch.ones(num_critics, 1, h)) for h in normed])
+        self.norm_shifts = nn.ParameterList([nn.Parameter(torch.zeros(num_critics, 1, h)) for h in normed])
         self.head = nn.Linear(sizes[-1], 1)  # shared by all members
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
-        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N].
+        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N]
 
         detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta).
         """
-        def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the selected members', maybe detached
+        def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the members', maybe detached
             param = param[members] if stacked and members is not None else param
             return param.detach() if detach_params else param
 
         x = torch.cat([obs, action], -1)
-        x = x.unsqueeze(0).expand(self.num_critics if members is None else len(members), *x.shape)  # [M, N, in]
+        num_members = self.num_critics if members is None else len(members)
+        x = x.unsqueeze(0).expand(num_members, *x.shape)  # [M, N, in]
         for k, (weight, bias) in enumerate(zip(self.weights, self.biases)):
             x = torch.baddbmm(use(bias), x, use(weight))  # [M, N, hidden]
             if k < len(self.norm_scales):
@@ -259,11 +269,13 @@ class CriticEnsemble(nn.Module):
                 x = torch.addcmul(use(self.norm_shifts[k]), x, use(self.norm_scales[k])).relu_()
             else:  # a hidden layer without LayerNorm
                 x = x.relu_()
-        return F.linear(x, use(self.head.weight, stacked=False), use(self.head.bias, stacked=False)).squeeze(-1)
+        head_weight, head_bias = use(self.head.weight, stacked=False), use(self.head.bias, stacked=False)
+        return F.linear(x, head_weight, head_bias).squeeze(-1)
 
     def forward_actions(self, obs: torch.Tensor, actions: torch.Tensor,
                         members: torch.Tensor | None = None) -> torch.Tensor:
-        """Q of the selected members on each state with each of its n actions: obs [B, o], actions [B, n, a] -> [M, B, n]."""
+        """Q of the selected members on each state with each of its n actions: obs [B, o], actions [B, n, a]
+        -> [M, B, n]."""
         batch_size, n, act_dim = actions.shape
         obs = obs.repeat_interleave(n, 0) if n > 1 else obs
         return self(obs, actions.reshape(batch_size * n, act_dim), members).view(-1, batch_size, n)
@@ -282,19 +294,21 @@ class Agent:
     def modules(self) -> dict[str, object]:
         """Everything a checkpoint stores."""
         return {k: getattr(self, k) for k in (
-            "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer", "temperature_optimizer")}
+            "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer",
+            "temperature_optimizer")}
 
 
 def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
     actor = Actor(obs_dim, act_dim, args.actor_hidden, args.actor_layernorm, args.std_parameterization,
                   args.kernel_scale_final).to(device)
-    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics, args.critic_layernorm,
-                                            kernel_scale_final=args.kernel_scale_final).to(device)
-                             for _ in range(2))
+    critic, target_critic = (CriticEnsemble(obs_dim + act_dim, args.critic_hidden, args.num_critics,
+                                            args.critic_layernorm, kernel_scale_final=args.kernel_scale_final)
+                             .to(device) for _ in range(2))
     target_critic.load_state_dict(critic.state_dict())
     target_critic.requires_grad_(False)
     # softplus^-1 of the initial temperature: WSRL's temperature_init under its softplus parameterisation
-    temperature_param = torch.tensor(math.log(math.expm1(args.init_temperature)), device=device, requires_grad=True)
+    temperature_param = torch.tensor(math.log(math.expm1(args.init_temperature)), device=device,
+                                     requires_grad=True)
     # a CUDA graph replays the optimiser step too: Adam must then keep its step count on the device
     capturable = device.type == "cuda" and args.compile and args.compile_mode == "reduce-overhead"
     return Agent(
@@ -306,25 +320,27 @@ def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> 
 
 
 # ---- algorithm ----
-# The method: its losses and update steps (CQL's here are shared by the CQL family; algos/README.md).
-# An update follows WSRL's (wsrl/agents/sac.py, cql.py, common/common.py): each loss draws its own random numbers
-# and every gradient is taken at the parameters before the update; online at --utd > 1, one batch of utd minibatches
-# takes utd critic steps, then actor, temperature and multiplier take one step on the whole batch.
+# The method: its losses and update steps (CQL's here are shared by the CQL family; algos/README.md). An
+# update follows WSRL's (wsrl/agents/sac.py, cql.py, common/common.py): each loss draws its own random numbers
+# and every gradient is taken at the parameters before the update; online at --utd > 1, one batch of utd
+# minibatches takes utd critic steps, then actor, temperature and multiplier take one step on the whole batch.
 def random_members(num_critics: int, k: int, device: torch.device) -> torch.Tensor | None:
-    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None (all
-    members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
+    """k members drawn at random with replacement, as WSRL's critic_subsample_size (jax.random.randint); None
+    (all members, nothing drawn) when k >= num_critics, as WSRL without subsampling (2 critics)."""
     return torch.randint(num_critics, (k,), device=device) if k < num_critics else None
 
 
 def backup_actions(args: Args) -> int:
-    """Policy samples per next state in the TD target and the temperature's entropy estimate: --backup-n-actions with
-    the max-target backup (WSRL's antmaze SAC), else one (WSRL's _compute_next_actions)."""
+    """Policy samples per next state in the TD target and the temperature's entropy estimate:
+    --backup-n-actions with the max-target backup (WSRL's antmaze SAC), else one (WSRL's
+    _compute_next_actions)."""
     return args.backup_n_actions if args.max_target_backup else 1
 
 
 def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, args: Args) -> torch.Tensor:
-    """Squared TD error of every member (q_data [E, B]) against r + gamma (1 - d) min over 2 random target members, at
-    policy samples of its own at s' (the max over them: the max-target backup). No entropy in the target (protocol §5)."""
+    """Squared TD error of every member (q_data [E, B]) against r + gamma (1 - d) min over 2 random target
+    members, at policy samples of its own at s' (the max over them: the max-target backup). No entropy in the
+    target (protocol §5)."""
     with torch.no_grad():
         next_actions = agent.actor.sample(batch["next_obs"], backup_actions(args))[0]  # [B, n, A]
         members = random_members(args.num_critics, 2, q_data.device)
@@ -334,56 +350,65 @@ def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, 
     return (q_data - target).pow(2).mean()  # the mean over members and batch, as WSRL's critic_loss_fn
 
 
-def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor,
-                    fixed_actions: torch.Tensor) -> torch.Tensor:
+def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor,
+                    actions: torch.Tensor, fixed_actions: torch.Tensor) -> torch.Tensor:
     """E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .)) (thesis Eq. 3.5), gradients into Q only.
 
     The softmax runs over each state's data action and the K fixed actions; Q and Q_off are the ensemble
     means. obs [B, o], actions [B, A], fixed_actions [K, A].
     """
     batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
-    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)  # [B, K+1, A]
+    # [B, K+1, A]
+    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)
     with torch.no_grad():
         log_p = F.log_softmax(offline_critic.forward_actions(obs, candidates).mean(0), -1)  # [B, K+1]
     log_q = F.log_softmax(critic.forward_actions(obs, candidates).mean(0), -1)
     return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
 
 
-def actor_loss(agent: Agent, obs: torch.Tensor, temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
-    """SAC actor loss against the min over all members; also the log-probs [B] and what else to log (nothing)."""
+def actor_loss(agent: Agent, obs: torch.Tensor,
+               temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """SAC actor loss against the min over all members; also the log-probs [B] and what else to log (none)."""
     actions, log_prob = agent.actor.sample(obs)
     q = agent.critic(obs, actions, detach_params=True).min(0).values  # [B]
     return (temperature * log_prob - q).mean(), log_prob, {}
 
 
-def temperature_loss(agent: Agent, next_obs: torch.Tensor, num_samples: int, target_entropy: float) -> torch.Tensor:
-    """WSRL's temperature_loss_fn: softplus(param) (H - target entropy), H estimated from policy samples of its own
-    at s' (as many per state as the TD target takes)."""
+def temperature_loss(agent: Agent, next_obs: torch.Tensor, num_samples: int,
+                     target_entropy: float) -> torch.Tensor:
+    """WSRL's temperature_loss_fn: softplus(param) (H - target entropy), H estimated from policy samples of
+    its own at s' (as many per state as the TD target takes)."""
     with torch.no_grad():
         log_prob = agent.actor.sample(next_obs, num_samples)[1]  # [B, n]
     return F.softplus(agent.temperature_param) * (-log_prob.mean() - target_entropy)
 
 
-def critic_objective(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def critic_objective(agent: Agent, batch: dict[str, torch.Tensor],
+                     args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The critic's loss, TD alone; also its parts, detached."""
     q_data = agent.critic(batch["obs"], batch["actions"])  # [E, B]
     critic_td = td_loss(agent, batch, q_data, args)
     return critic_td, {"losses/critic_td": critic_td.detach(), "losses/q_data": q_data.detach().mean()}
 
 
-def actor_objective(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def actor_objective(agent: Agent, batch: dict[str, torch.Tensor],
+                    args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The losses of actor and temperature, summed: each reaches its own parameters only."""
     temperature = F.softplus(agent.temperature_param).detach()
     policy_loss, log_prob, logs = actor_loss(agent, batch["obs"], temperature)
-    alpha_loss = temperature_loss(agent, batch["next_obs"], backup_actions(args), -float(batch["actions"].shape[-1]))
-    return policy_loss + alpha_loss, {"losses/actor": policy_loss.detach(), "losses/temperature": alpha_loss.detach(),
-                                      "charts/temperature": temperature, "charts/entropy": -log_prob.detach().mean(), **logs}
+    alpha_loss = temperature_loss(agent, batch["next_obs"], backup_actions(args),
+                                  -float(batch["actions"].shape[-1]))
+    return policy_loss + alpha_loss, {"losses/actor": policy_loss.detach(),
+                                      "losses/temperature": alpha_loss.detach(),
+                                      "charts/temperature": temperature,
+                                      "charts/entropy": -log_prob.detach().mean(), **logs}
 
 
 def optimizer_step(loss: torch.Tensor, optimizers: list[torch.optim.Optimizer],
                    idle: tuple[torch.optim.Optimizer, ...] = ()) -> None:
-    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's agent
-    does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves them."""
+    """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's
+    agent does in an update of some networks only (its other losses are 0.0): Adam's momentum still moves
+    them."""
     for optimizer in (*optimizers, *idle):
         optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -402,36 +427,41 @@ def soft_update(agent: Agent, tau: float) -> None:
 
 
 def update_step(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> dict[str, torch.Tensor]:
-    """One update of every network, as WSRL's update: all losses at the parameters before it (the actor's loss sees
-    the critic before its step), then the target's soft update. Returns detached losses (no host sync)."""
+    """One update of every network, as WSRL's update: all losses at the parameters before it (the actor's loss
+    sees the critic before its step), then the target's soft update. Returns detached losses (no host sync)"""
     critic_loss, critic_logs = critic_objective(agent, batch, args)
     others_loss, others_logs = actor_objective(agent, batch, args)
-    optimizer_step(critic_loss + others_loss, [agent.critic_optimizer, agent.actor_optimizer, agent.temperature_optimizer])
+    optimizer_step(critic_loss + others_loss,
+                   [agent.critic_optimizer, agent.actor_optimizer, agent.temperature_optimizer])
     soft_update(agent, args.tau)
     return {**critic_logs, **others_logs}
 
 
 def high_utd_update_step(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> dict[str, torch.Tensor]:
-    """One env step at --utd > 1, as WSRL's update_high_utd: the batch [utd * b] in utd disjoint minibatches, each a
-    critic step and target update, then one step of actor and temperature on the whole batch; the optimizers a step
-    leaves out step on zero gradients, as in WSRL. Returns detached losses, the critic's averaged over the minibatches."""
-    minibatches = {name: column.view(args.utd, -1, *column.shape[1:]) for name, column in batch.items()}  # [utd, b]
+    """One env step at --utd > 1, as WSRL's update_high_utd: the batch [utd * b] in utd disjoint minibatches,
+    each a critic step and target update, then one step of actor and temperature on the whole batch; the
+    optimizers a step leaves out step on zero gradients, as in WSRL. Returns detached losses, the critic's
+    averaged over the minibatches."""
+    # [utd, b]
+    minibatches = {name: column.view(args.utd, -1, *column.shape[1:]) for name, column in batch.items()}
     others = (agent.actor_optimizer, agent.temperature_optimizer)
     critic_logs = []
     for k in range(args.utd):
-        critic_loss, logs = critic_objective(agent, {name: column[k] for name, column in minibatches.items()}, args)
+        critic_loss, logs = critic_objective(agent, {name: column[k] for name, column in minibatches.items()},
+                                             args)
         optimizer_step(critic_loss, [agent.critic_optimizer], others)
         soft_update(agent, args.tau)
         critic_logs.append(logs)
     others_loss, others_logs = actor_objective(agent, batch, args)
     optimizer_step(others_loss, list(others), (agent.critic_optimizer,))
-    return {**{k: torch.stack([logs[k] for logs in critic_logs]).mean() for k in critic_logs[0]}, **others_logs}
+    return {**{k: torch.stack([logs[k] for logs in critic_logs]).mean() for k in critic_logs[0]},
+            **others_logs}
 
 
 # ---- replay and evaluation ----
-# Shared: the same, byte for byte, in every file that has it, except what algos/README.md lists as a file's own.
+# Shared: the same, byte for byte, in every file that has it, but for what algos/README.md lists as its own.
 class ReplayBuffer:
-    """Transitions as preallocated tensors on the device, one per column; batches are drawn with torch.randint."""
+    """Transitions as preallocated tensors on the device, one per column; batches drawn with torch.randint."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
         self.columns = {"obs": torch.zeros(capacity, obs_dim, device=device),
@@ -452,7 +482,8 @@ class ReplayBuffer:
         return {name: column[idx] for name, column in self.columns.items()}
 
     def state_dict(self) -> dict:
-        return {"size": self.size, **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
+        return {"size": self.size,
+                **{name: column[: self.size].cpu() for name, column in self.columns.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         self.size = state["size"]
@@ -471,7 +502,8 @@ def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int
     the same results (the actor is asked for one env's action at a time either way)."""
 
     def policy(obs: np.ndarray) -> np.ndarray:
-        return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0].cpu().numpy()
+        action = actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0]
+        return action.cpu().numpy()
 
     seeds = [EVAL_SEED + k for k in range(episodes)] if seeds is None else seeds
     results = env.run_episodes(policy, seeds)  # [(success, return)]
@@ -480,19 +512,20 @@ def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int
 
 def evaluations(args: Args, actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, phase: str, step: int,
                 device: torch.device) -> tuple[float, float, float, float]:
-    """One evaluation under --eval-starts: (success, return) on the fixed starts, then on fresh ones, NaN for a kind
-    not played. The fresh starts are new at every evaluation, as WSRL's eval env, seeded once per run, draws them;
-    here each episode's reset seed comes from a stream of their own keyed by (--seed, phase, step), so that a
-    resumed run plays the same episodes and nothing of training's random streams is drawn."""
-    fixed = evaluate(actor, env, args.eval_episodes, device) if args.eval_starts != "fresh" else (math.nan, math.nan)
+    """One evaluation under --eval-starts: (success, return) on the fixed starts, then on fresh ones, NaN for
+    a kind not played. The fresh starts are new at every evaluation, as WSRL's eval env, seeded once per run,
+    draws them; here each episode's reset seed comes from a stream of their own keyed by (--seed, phase,
+    step), so that a resumed run plays the same episodes and nothing of training's random streams is drawn."""
+    episodes = args.eval_episodes
+    fixed = (math.nan, math.nan) if args.eval_starts == "fresh" else evaluate(actor, env, episodes, device)
     if args.eval_starts == "fixed":
         return (*fixed, math.nan, math.nan)
     stream = np.random.SeedSequence([FRESH_EVAL_SEED, args.seed, int(phase == "online"), step])
-    return (*fixed, *evaluate(actor, env, args.eval_episodes, device, stream.generate_state(args.eval_episodes).tolist()))
+    return (*fixed, *evaluate(actor, env, episodes, device, stream.generate_state(episodes).tolist()))
 
 
 def policy_action(actor: Actor, obs: np.ndarray, device: torch.device) -> np.ndarray:
-    """A sample of the policy in one observation, for the env (which needs it on the host: one sync per step)."""
+    """The policy's deterministic action in one observation, for the env (on the host: one sync per step)."""
     return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
 
 
@@ -502,11 +535,13 @@ def episode_seed(args: Args, episode: int) -> int:
 
 
 def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused in one line."""
+    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused
+    in one line."""
     maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
     try:
-        return (data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(
-            args.env, layout, args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads()), **maze))
+        workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
+        return (data.make_env(args.env, layout, train=True, **maze),
+                data.make_eval_env(args.env, layout, workers, **maze))
     except ValueError as e:
         refuse(f"--maze-start / --maze-goal: {e}")
 
@@ -523,8 +558,8 @@ def main(args: Args) -> Path:
     # task (no dataset: SAC learns from scratch, on the env's own observation layout)
     env, eval_env = make_envs(args, "minari")
     obs_dim, act_dim = env.observation_dim, env.action_dim
-    print(f"[{ALGO}] {args.env}: online from scratch, obs {obs_dim}, act {act_dim}, device {device}, run dir {run_dir}",
-          flush=True)
+    print(f"[{ALGO}] {args.env}: online from scratch, obs {obs_dim}, act {act_dim}, device {device}, "
+          f"run dir {run_dir}", flush=True)
 
     # agent, and the run's state: new, from --load-offline, or where --resume left off
     agent = make_agent(args, obs_dim, act_dim, device)
@@ -540,12 +575,14 @@ def main(args: Args) -> Path:
     guard = FiniteGuard(run_dir, state["phase"], state["step"])
     stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
 
-    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (the agent)
-        state["train_time"] = logger.train_time()  # seconds trained, over every process of the run (Table C.2)
+    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (agent)
+        # seconds trained, over every process of the run (Table C.2)
+        state["train_time"] = logger.train_time()
         save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
 
     # online phase: warm-up of uniform random actions, then UTD updates
-    diagnostics = CriticDiagnostics(args, run_dir, state, None, None, device) if args.diagnostics else None  # no Q_off
+    # no Q_off
+    diagnostics = CriticDiagnostics(args, run_dir, state, None, None, device) if args.diagnostics else None
 
     def behaviour_action(step: int, obs: np.ndarray) -> np.ndarray:
         if step < args.warmup_steps:  # drawn from torch's generator, so that a resumed run draws the same
@@ -563,10 +600,11 @@ def main(args: Args) -> Path:
         action = behaviour_action(step, obs) if next_action is None else next_action
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # time-limit ends are not terminal: they are bootstrapped
-        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs, terminals=float(terminated))
+        online_buffer.add(obs=obs, actions=action, rewards=reward, next_obs=next_obs,
+                          terminals=float(terminated))
         obs = next_obs
         state["step"] = step = step + 1
-        # --act-before-update: the next action before this step's update, so that on a GPU the env step overlaps it
+        # --act-before-update: the next action before this step's update (on a GPU the env step overlaps it)
         next_action = (behaviour_action(step, obs) if args.act_before_update and step < args.online_steps
                        and not (terminated or truncated) else None)
         # no update before the online buffer holds a batch (WSRL's finetune.py), from a zero warm-up too
@@ -592,7 +630,8 @@ def main(args: Args) -> Path:
                 save("checkpoint.pt")
             stop.at_safe_point(save, run_dir, "online", step)
             obs = env.reset(seed=episode_seed(args, state["episode"]))
-    logger.eval("online", state["step"], *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
+    logger.eval("online", state["step"],
+                *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
     save("final.pt")
     state["finished"] = True
     save("checkpoint.pt")
