@@ -158,13 +158,16 @@ IQL_NETS = dict(actor_hidden=(256, 256), critic_hidden=(256, 256), actor_lr=3e-4
 PRESETS = {
     "antmaze": dict(offline_steps=1_000_000, online_steps=400_000, batch_size=512, num_critics=10,
                     eval_every=5_000, eval_episodes=20, offline_eval_every=100_000, log_every=5_000,
-                    checkpoint_every=50_000, expectile=0.9, awr_temperature=10.0, actor_dropout=0.0, **IQL_NETS),
+                    checkpoint_every=50_000, expectile=0.9, awr_temperature=10.0, actor_dropout=0.0,
+                    **IQL_NETS),
     "adroit": dict(offline_steps=40_000, online_steps=400_000, batch_size=512, num_critics=10,
                    eval_every=5_000, eval_episodes=20, offline_eval_every=10_000, log_every=5_000,
-                   checkpoint_every=50_000, expectile=0.7, awr_temperature=0.5, actor_dropout=0.1, **IQL_NETS),
+                   checkpoint_every=50_000, expectile=0.7, awr_temperature=0.5, actor_dropout=0.1,
+                   **IQL_NETS),
     "kitchen": dict(offline_steps=250_000, online_steps=400_000, batch_size=512, num_critics=10,
                     eval_every=5_000, eval_episodes=20, offline_eval_every=50_000, log_every=5_000,
-                    checkpoint_every=50_000, expectile=0.7, awr_temperature=0.5, actor_dropout=0.1, **IQL_NETS),
+                    checkpoint_every=50_000, expectile=0.7, awr_temperature=0.5, actor_dropout=0.1,
+                    **IQL_NETS),
     "pointmaze": dict(expectile=0.9, awr_temperature=10.0, actor_dropout=0.0, **IQL_NETS),  # antmaze's IQL
 }
 TASK_PRESETS = {  # door-binary: UTD 1 as WSRL's launch_cql_finetune.sh (Table C.1's 16 is ANCHOR's own)
@@ -443,12 +446,12 @@ def actor_loss(agent: IQLAgent, batch: dict[str, torch.Tensor],
     members of its own draw and V before the update, without gradient: the loss reaches neither Q nor V. Also
     the weights [B] and the policy's (mean, log-std) on the batch."""
     with torch.no_grad():
-        # [B]
+        # advantage: [B]
         advantage = advantage_target(agent, batch, args) - agent.value(batch["obs"], batch["obs"][:, :0])[0]
     weights = (args.awr_temperature * advantage).exp().clamp(max=100.0)  # [B], IQL's clip
     mean, log_std = agent.actor(batch["obs"])
     z = (batch["actions"] - mean) / log_std.exp()
-    # of the unsquashed Gaussian: [B]
+    # log_prob: of the unsquashed Gaussian, [B]
     log_prob = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     return -(weights * log_prob).mean(), weights, (mean, log_std)
 
@@ -477,7 +480,7 @@ def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs:
     means. obs [B, o], actions [B, A], fixed_actions [K, A].
     """
     batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
-    # [B, K+1, A]
+    # candidates: [B, K+1, A]
     candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)
     with torch.no_grad():
         log_p = F.log_softmax(offline_critic.forward_actions(obs, candidates).mean(0), -1)  # [B, K+1]
@@ -669,46 +672,27 @@ def main(args: Args) -> Path:
     agent = make_iql_agent(args, obs_dim, act_dim, device)
     update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
-    expected = architecture(args, obs_dim, act_dim)
-    state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
-    if state is None:
+    # the run's state, logger and checkpoints (a SIGTERM stops it at a safe point, resumable)
+    expected = architecture(args, obs_dim, act_dim)  # what a checkpoint must share with this run
+    run = Run(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device, env, eval_env)
+    if run.state is None:  # it had finished
         return run_dir
-    logger = Logger(args, run_dir, state)
-    guard = FiniteGuard(run_dir, state["phase"], state["step"])
-    stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
-
-    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (agent)
-        # seconds trained, over every process of the run (Table C.2)
-        state["train_time"] = logger.train_time()
-        save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
+    state, logger = run.state, run.logger
 
     # offline phase: IQL on the dataset
     if state["phase"] == "offline":
-        last_log = state["step"]
         while state["step"] < args.offline_steps:
             losses = update(agent, offline_buffer.sample(args.batch_size), args)
-            guard.update(losses, "offline", state["step"])
+            run.updated(losses, "offline", state["step"], 1)
             state["step"] = step = state["step"] + 1
-            if step % args.log_every == 0 or step == args.offline_steps:
-                guard.check("offline", step)
-                logger.scalars(losses, step)
-                logger.progress("offline", step, args.offline_steps, step - last_log, 0,
-                                args.offline_steps - step)
-                last_log = step
-            else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
-                logger.tick("offline", step, args.offline_steps, step - last_log, 0,
-                            args.offline_steps - step)
+            run.log("offline", step, args.offline_steps - step)  # every --log-every steps, a line every 30 s
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
                 logger.eval("offline", step,
                             *evaluations(args, agent.actor, eval_env, "offline", step, device))
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
-                save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
-            if step % args.checkpoint_every == 0 and step < args.offline_steps:
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "offline", step)
-        save("offline.pt")
-        state.update(phase="online", step=0, episode=0)
-        save("checkpoint.pt")
+                run.save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
+            run.safe_point("offline", step)  # checkpoint.pt every --checkpoint-every; a SIGTERM stops here
+        run.end_offline()
 
     # online phase: warm-up with the frozen pretrained policy, then UTD updates from the online buffer only
     offline_actor = None  # pi_off of the KL term: a copy, as in anchor.py, so that building it draws nothing
@@ -728,7 +712,7 @@ def main(args: Args) -> Path:
                                         fixed_shift_actions(10, act_dim, args.seed, device), device)
 
     obs = env.reset(seed=episode_seed(args, state["episode"]))
-    last_log, updates_since_log, next_action = state["step"], 0, None
+    next_action = None
     while state["step"] < args.online_steps:
         step = state["step"]
         if step % args.eval_every == 0:
@@ -751,32 +735,16 @@ def main(args: Args) -> Path:
                 kl_weight.fill_(kl_weight_schedule(step, args))
                 batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
                 losses = diagnosed(diagnostics, update, agent, batch, args, offline_actor, kl_weight)
-                guard.update(losses, "online", step)
-            updates_since_log += args.utd
-        if step % args.log_every == 0:
-            guard.check("online", step)
-            if updates_since_log:  # the last update's losses, and the diagnostics
-                logger.scalars({**losses, **(diagnostics.log(agent, step) if diagnostics else {})}, step)
-            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
-                            args.utd * (args.online_steps - max(step, args.warmup_steps)))
-            last_log, updates_since_log = step, 0
-        else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
-            logger.tick("online", step, args.online_steps, updates_since_log, step - last_log,
-                        args.utd * (args.online_steps - max(step, args.warmup_steps)))
+                run.updated(losses, "online", step, 1)  # one gradient step
+        # TensorBoard and the progress line every --log-every steps, a line every 30 s between
+        run.log("online", step, args.utd * (args.online_steps - max(step, args.warmup_steps)), diagnostics)
         if terminated or truncated:
             state["episode"] += 1
-            if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
-                state["checkpointed"] = step
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "online", step)
+            run.safe_point("online", step)  # checkpoint.pt past each --checkpoint-every; a SIGTERM stops here
             obs = env.reset(seed=episode_seed(args, state["episode"]))
     logger.eval("online", state["step"],
                 *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
-    save("final.pt")
-    state["finished"] = True
-    save("checkpoint.pt")
-    for opened in (logger, env, eval_env, stop):
-        opened.close()
+    run.finish()
     return run_dir
 
 
@@ -784,8 +752,9 @@ def main(args: Args) -> Path:
 # ---- run bookkeeping ----
 # Not the method: nothing below is read to follow it, and it is the same, byte for byte, in every file that has it,
 # except what algos/README.md lists as a file's own. What main calls to check the flags, start or resume the run, save
-# and stop safely: refusals, --resume, the run directory and its lock, signals, atomic writes, checkpoints, the
-# finite guard, the diagnostics and the logger (Python looks names up when main runs, so main may call them here).
+# and stop safely (Run: its calls are main's run.updated, run.log, run.safe_point, run.save): refusals, --resume, the
+# run directory and its lock, signals, atomic writes, checkpoints, the finite guard, the diagnostics and the logger
+# (Python looks names up when main runs, so main may call them here).
 DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
     "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
@@ -1351,20 +1320,88 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     return state
 
 
-def save_run_file(path: Path, agent: Agent, state: dict, guard: "FiniteGuard", args: Args, expected: dict,
-                  online_buffer: ReplayBuffer) -> None:
-    """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); any other name
-    (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. Nothing trained after a
-    non-finite loss is saved."""
-    guard.check(state["phase"], state["step"])
-    written_by = {"algo": ALGO, "architecture": expected, "torch_version": torch.__version__}
-    if path.name == "checkpoint.pt":
-        device = online_buffer.columns["obs"].device
-        save_atomic({"agent": agent_state(agent), "online_buffer": online_buffer.state_dict(),
-                     "torch_rng": torch.get_rng_state(), "state": state, **written_by,
-                     "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
-    else:
-        save_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(args)}, path)
+class Run:
+    """What main's loop calls of the bookkeeping: Run(...) starts the run or resumes it (state None: it had
+    finished), updated(...) after each update, log(...) at every step, safe_point(...) where the run may stop,
+    save(name) for the agent's files, end_offline() and finish(). It holds the run's state (phase, step, episode,
+    evaluations), the logger, the finite guard and the stop signal (SIGTERM / SIGUSR1: checkpoint.pt at the next
+    safe point, then exit); opened: what to close before the exit (the envs)."""
+
+    def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
+                 offline_checkpoint: dict | None, expected: dict, device: torch.device, *opened):
+        self.args, self.run_dir, self.agent, self.online_buffer, self.expected = (args, run_dir, agent,
+                                                                                  online_buffer, expected)
+        self.state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
+        if self.state is None:
+            return
+        self.logger = Logger(args, run_dir, self.state)
+        self.guard = FiniteGuard(run_dir, self.state["phase"], self.state["step"])
+        self.opened, self.stop = opened, StopSignal(self.logger, *opened)
+        self.last_log, self.updates, self.losses = self.state["step"], 0, {}  # since the last --log-every line
+
+    def save(self, name: str) -> None:
+        """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); any other name
+        (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. Nothing trained after
+        a non-finite loss is saved."""
+        state, agent, path = self.state, self.agent, self.run_dir / name
+        state["train_time"] = self.logger.train_time()  # over every process of the run (Table C.2)
+        self.guard.check(state["phase"], state["step"])
+        written_by = {"algo": ALGO, "architecture": self.expected, "torch_version": torch.__version__}
+        if name == "checkpoint.pt":
+            device = self.online_buffer.columns["obs"].device
+            save_atomic({"agent": agent_state(agent), "online_buffer": self.online_buffer.state_dict(),
+                         "torch_rng": torch.get_rng_state(), "state": state, **written_by,
+                         "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
+        else:
+            save_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
+
+    def updated(self, losses: dict[str, torch.Tensor], phase: str, step: int, count: int) -> None:
+        """count gradient steps ran, the last one's losses (the guard sees each without a host sync)."""
+        self.guard.update(losses, phase, step)
+        self.losses, self.updates = losses, self.updates + count
+
+    def log(self, phase: str, step: int, updates_left: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
+        """Every --log-every steps (and at the offline phase's end): the guard's check, the last update's losses
+        and the diagnostics in TensorBoard, the progress line; in between, a progress line on stdout every 30 s
+        (the first within 15 s). updates_left: gradient steps still to run, for the ETA."""
+        args = self.args
+        total = args.offline_steps if phase == "offline" else args.online_steps
+        env_steps = step - self.last_log if phase == "online" else 0
+        if step % args.log_every == 0 or (phase == "offline" and step == total):
+            self.guard.check(phase, step)
+            if self.updates:
+                extra = diagnostics.log(self.agent, step) if diagnostics else {}
+                self.logger.scalars({**self.losses, **extra}, step)
+            self.logger.progress(phase, step, total, self.updates, env_steps, updates_left)
+            self.last_log, self.updates = step, 0
+        else:
+            self.logger.tick(phase, step, total, self.updates, env_steps, updates_left)
+
+    def safe_point(self, phase: str, step: int) -> None:
+        """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple),
+        and the stop, if a signal came."""
+        every, state = self.args.checkpoint_every, self.state
+        if phase == "offline" and step % every == 0 and step < self.args.offline_steps:
+            self.save("checkpoint.pt")
+        if phase == "online" and step // every > state.get("checkpointed", 0) // every:
+            state["checkpointed"] = step
+            self.save("checkpoint.pt")
+        self.stop.at_safe_point(self.save, self.run_dir, phase, step)
+
+    def end_offline(self) -> None:
+        """offline.pt, then the online phase's start in checkpoint.pt."""
+        self.save("offline.pt")
+        self.state.update(phase="online", step=0, episode=0)
+        self.save("checkpoint.pt")
+        self.last_log, self.updates = 0, 0
+
+    def finish(self) -> None:
+        """final.pt, checkpoint.pt marked finished (a --resume then has nothing to do), everything closed."""
+        self.save("final.pt")
+        self.state["finished"] = True
+        self.save("checkpoint.pt")
+        for closing in (self.logger, *self.opened, self.stop):
+            closing.close()
 
 
 def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:

@@ -409,7 +409,7 @@ def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor,
         current_actions, current_log_probs = agent.actor.sample(obs, n)  # [B, n, A], [B, n]
         next_actions, next_log_probs = agent.actor.sample(batch["next_obs"], n)
     members = random_members(args.num_critics, 2, obs.device)
-    # [2, B, 3n]
+    # q: [2, B, 3n]
     q = agent.critic.forward_actions(obs, torch.cat([uniform, current_actions, next_actions], 1), members)
     q_uniform, q_current, q_next = q.split(n, -1)  # each [2, B, n]
     q_data_members = q_data if members is None else q_data[members]  # [2, B]
@@ -450,7 +450,7 @@ def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs:
     means. obs [B, o], actions [B, A], fixed_actions [K, A].
     """
     batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
-    # [B, K+1, A]
+    # candidates: [B, K+1, A]
     candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)
     with torch.no_grad():
         log_p = F.log_softmax(offline_critic.forward_actions(obs, candidates).mean(0), -1)  # [B, K+1]
@@ -562,7 +562,7 @@ def high_utd_update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha
     minibatches, each a critic step (each sees the last one's critic), then one step of actor, temperature and
     multiplier on the whole batch, without a target update. As in WSRL, the optimizers a step leaves out step
     on zero gradients. Returns detached losses, the critic's averaged over the minibatches."""
-    # [utd, b]
+    # minibatches: [utd, b]
     minibatches = {name: column.view(args.utd, -1, *column.shape[1:]) for name, column in batch.items()}
     others = (agent.actor_optimizer, agent.temperature_optimizer, agent.multiplier_optimizer)
     critic_logs = [critic_step(agent, {name: column[k] for name, column in minibatches.items()}, cql_alpha,
@@ -738,50 +738,31 @@ def main(args: Args) -> Path:
     # the pre-sample stage: critic steps alone, actor and temperature frozen
     presample_update = torch.compile(critic_step, mode=args.compile_mode) if args.compile else critic_step
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
-    expected = architecture(args, obs_dim, act_dim)
-    state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
-    if state is None:
+    # the run's state, logger and checkpoints (a SIGTERM stops it at a safe point, resumable)
+    expected = architecture(args, obs_dim, act_dim)  # what a checkpoint must share with this run
+    run = Run(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device, env, eval_env)
+    if run.state is None:  # it had finished
         return run_dir
-    logger = Logger(args, run_dir, state)
-    guard = FiniteGuard(run_dir, state["phase"], state["step"])
-    stop = StopSignal(logger, env, eval_env)  # SIGTERM / SIGUSR1: checkpoint at the next safe point and exit
-
-    def save(name: str) -> None:  # checkpoint.pt (resumable), or offline.pt, offline_{t}.pt, final.pt (agent)
-        # seconds trained, over every process of the run (Table C.2)
-        state["train_time"] = logger.train_time()
-        save_run_file(run_dir / name, agent, state, guard, args, expected, online_buffer)
+    state, logger = run.state, run.logger
 
     # offline phase: CQL on the dataset
     if state["phase"] == "offline":
-        last_log = state["step"]
         while state["step"] < args.offline_steps:
             losses = update(agent, offline_buffer.sample(args.batch_size), args.alpha_off, args)
-            guard.update(losses, "offline", state["step"])
+            run.updated(losses, "offline", state["step"], 1)
             state["step"] = step = state["step"] + 1
-            if step % args.log_every == 0 or step == args.offline_steps:
-                guard.check("offline", step)
-                logger.scalars(losses, step)
-                logger.progress("offline", step, args.offline_steps, step - last_log, 0,
-                                args.offline_steps - step)
-                last_log = step
-            else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
-                logger.tick("offline", step, args.offline_steps, step - last_log, 0,
-                            args.offline_steps - step)
+            run.log("offline", step, args.offline_steps - step)  # every --log-every steps, a line every 30 s
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
                 logger.eval("offline", step,
                             *evaluations(args, agent.actor, eval_env, "offline", step, device))
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
-                save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
-            if step % args.checkpoint_every == 0 and step < args.offline_steps:
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "offline", step)
-        save("offline.pt")
-        state.update(phase="online", step=0, episode=0)
-        save("checkpoint.pt")
+                run.save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
+            run.safe_point("offline", step)  # checkpoint.pt every --checkpoint-every; a SIGTERM stops here
+        run.end_offline()
 
     # online phase: a new critic (once: a resumed run has it already), the pre-sample stage, then plain SAC
     if not state.get("critic_reset"):
-        agent = keep_only_the_actor(agent, args, obs_dim, act_dim, device)
+        agent = run.agent = keep_only_the_actor(agent, args, obs_dim, act_dim, device)
         state["critic_reset"] = True
     set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
     critic_shift, diagnostics = critic_shift_and_diagnostics(args, agent, run_dir, state, act_dim, device)
@@ -792,7 +773,7 @@ def main(args: Args) -> Path:
         return policy_action(agent.actor, obs, device)
 
     obs = env.reset(seed=episode_seed(args, state["episode"]))
-    last_log, updates_since_log, next_action = state["step"], 0, None
+    next_action = None
     while state["step"] < args.online_steps:
         step = state["step"]
         if step % args.eval_every == 0:
@@ -817,39 +798,22 @@ def main(args: Args) -> Path:
                 batch = mixed_batch(online_buffer, offline_buffer, args.batch_size, args.offline_ratio)
                 losses = diagnosed(diagnostics, presample_update, agent, batch, args.alpha_on, args,
                                    critic_shift)
-                guard.update(losses, "online", step)
-            updates_since_log += utd
+                run.updated(losses, "online", step, 1)  # one gradient step
         elif not presampling and online_buffer.size >= args.batch_size * utd:  # SAC: utd minibatches
             batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * utd, args.offline_ratio)
             losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
-            guard.update(losses, "online", step)
-            updates_since_log += utd
-        if step % args.log_every == 0:
-            guard.check("online", step)
-            if updates_since_log:  # the last update's losses, and the diagnostics
-                logger.scalars({**losses, **(diagnostics.log(agent, step) if diagnostics else {})}, step)
-            logger.progress("online", step, args.online_steps, updates_since_log, step - last_log,
-                            args.presample_utd * max(args.presample_steps - step, 0)
-                            + args.utd * (args.online_steps - max(step, args.presample_steps)))
-            last_log, updates_since_log = step, 0
-        else:  # between them, a progress line on stdout every 30 s (the first within 15 s)
-            logger.tick("online", step, args.online_steps, updates_since_log, step - last_log,
-                        args.presample_utd * max(args.presample_steps - step, 0)
-                        + args.utd * (args.online_steps - max(step, args.presample_steps)))
+            run.updated(losses, "online", step, utd)
+        # TensorBoard and the progress line every --log-every steps, a line every 30 s between
+        run.log("online", step, args.presample_utd * max(args.presample_steps - step, 0)
+                + args.utd * (args.online_steps - max(step, args.presample_steps)),
+                diagnostics)
         if terminated or truncated:
             state["episode"] += 1
-            if step // args.checkpoint_every > state.get("checkpointed", 0) // args.checkpoint_every:
-                state["checkpointed"] = step
-                save("checkpoint.pt")
-            stop.at_safe_point(save, run_dir, "online", step)
+            run.safe_point("online", step)  # checkpoint.pt past each --checkpoint-every; a SIGTERM stops here
             obs = env.reset(seed=episode_seed(args, state["episode"]))
     logger.eval("online", state["step"],
                 *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
-    save("final.pt")
-    state["finished"] = True
-    save("checkpoint.pt")
-    for opened in (logger, env, eval_env, stop):
-        opened.close()
+    run.finish()
     return run_dir
 
 
@@ -857,8 +821,9 @@ def main(args: Args) -> Path:
 # ---- run bookkeeping ----
 # Not the method: nothing below is read to follow it, and it is the same, byte for byte, in every file that has it,
 # except what algos/README.md lists as a file's own. What main calls to check the flags, start or resume the run, save
-# and stop safely: refusals, --resume, the run directory and its lock, signals, atomic writes, checkpoints, the
-# finite guard, the diagnostics and the logger (Python looks names up when main runs, so main may call them here).
+# and stop safely (Run: its calls are main's run.updated, run.log, run.safe_point, run.save): refusals, --resume, the
+# run directory and its lock, signals, atomic writes, checkpoints, the finite guard, the diagnostics and the logger
+# (Python looks names up when main runs, so main may call them here).
 DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
     "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
@@ -1424,20 +1389,88 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     return state
 
 
-def save_run_file(path: Path, agent: Agent, state: dict, guard: "FiniteGuard", args: Args, expected: dict,
-                  online_buffer: ReplayBuffer) -> None:
-    """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); any other name
-    (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. Nothing trained after a
-    non-finite loss is saved."""
-    guard.check(state["phase"], state["step"])
-    written_by = {"algo": ALGO, "architecture": expected, "torch_version": torch.__version__}
-    if path.name == "checkpoint.pt":
-        device = online_buffer.columns["obs"].device
-        save_atomic({"agent": agent_state(agent), "online_buffer": online_buffer.state_dict(),
-                     "torch_rng": torch.get_rng_state(), "state": state, **written_by,
-                     "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
-    else:
-        save_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(args)}, path)
+class Run:
+    """What main's loop calls of the bookkeeping: Run(...) starts the run or resumes it (state None: it had
+    finished), updated(...) after each update, log(...) at every step, safe_point(...) where the run may stop,
+    save(name) for the agent's files, end_offline() and finish(). It holds the run's state (phase, step, episode,
+    evaluations), the logger, the finite guard and the stop signal (SIGTERM / SIGUSR1: checkpoint.pt at the next
+    safe point, then exit); opened: what to close before the exit (the envs)."""
+
+    def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
+                 offline_checkpoint: dict | None, expected: dict, device: torch.device, *opened):
+        self.args, self.run_dir, self.agent, self.online_buffer, self.expected = (args, run_dir, agent,
+                                                                                  online_buffer, expected)
+        self.state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
+        if self.state is None:
+            return
+        self.logger = Logger(args, run_dir, self.state)
+        self.guard = FiniteGuard(run_dir, self.state["phase"], self.state["step"])
+        self.opened, self.stop = opened, StopSignal(self.logger, *opened)
+        self.last_log, self.updates, self.losses = self.state["step"], 0, {}  # since the last --log-every line
+
+    def save(self, name: str) -> None:
+        """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); any other name
+        (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. Nothing trained after
+        a non-finite loss is saved."""
+        state, agent, path = self.state, self.agent, self.run_dir / name
+        state["train_time"] = self.logger.train_time()  # over every process of the run (Table C.2)
+        self.guard.check(state["phase"], state["step"])
+        written_by = {"algo": ALGO, "architecture": self.expected, "torch_version": torch.__version__}
+        if name == "checkpoint.pt":
+            device = self.online_buffer.columns["obs"].device
+            save_atomic({"agent": agent_state(agent), "online_buffer": self.online_buffer.state_dict(),
+                         "torch_rng": torch.get_rng_state(), "state": state, **written_by,
+                         "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
+        else:
+            save_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
+
+    def updated(self, losses: dict[str, torch.Tensor], phase: str, step: int, count: int) -> None:
+        """count gradient steps ran, the last one's losses (the guard sees each without a host sync)."""
+        self.guard.update(losses, phase, step)
+        self.losses, self.updates = losses, self.updates + count
+
+    def log(self, phase: str, step: int, updates_left: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
+        """Every --log-every steps (and at the offline phase's end): the guard's check, the last update's losses
+        and the diagnostics in TensorBoard, the progress line; in between, a progress line on stdout every 30 s
+        (the first within 15 s). updates_left: gradient steps still to run, for the ETA."""
+        args = self.args
+        total = args.offline_steps if phase == "offline" else args.online_steps
+        env_steps = step - self.last_log if phase == "online" else 0
+        if step % args.log_every == 0 or (phase == "offline" and step == total):
+            self.guard.check(phase, step)
+            if self.updates:
+                extra = diagnostics.log(self.agent, step) if diagnostics else {}
+                self.logger.scalars({**self.losses, **extra}, step)
+            self.logger.progress(phase, step, total, self.updates, env_steps, updates_left)
+            self.last_log, self.updates = step, 0
+        else:
+            self.logger.tick(phase, step, total, self.updates, env_steps, updates_left)
+
+    def safe_point(self, phase: str, step: int) -> None:
+        """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple),
+        and the stop, if a signal came."""
+        every, state = self.args.checkpoint_every, self.state
+        if phase == "offline" and step % every == 0 and step < self.args.offline_steps:
+            self.save("checkpoint.pt")
+        if phase == "online" and step // every > state.get("checkpointed", 0) // every:
+            state["checkpointed"] = step
+            self.save("checkpoint.pt")
+        self.stop.at_safe_point(self.save, self.run_dir, phase, step)
+
+    def end_offline(self) -> None:
+        """offline.pt, then the online phase's start in checkpoint.pt."""
+        self.save("offline.pt")
+        self.state.update(phase="online", step=0, episode=0)
+        self.save("checkpoint.pt")
+        self.last_log, self.updates = 0, 0
+
+    def finish(self) -> None:
+        """final.pt, checkpoint.pt marked finished (a --resume then has nothing to do), everything closed."""
+        self.save("final.pt")
+        self.state["finished"] = True
+        self.save("checkpoint.pt")
+        for closing in (self.logger, *self.opened, self.stop):
+            closing.close()
 
 
 def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:

@@ -3,6 +3,7 @@
   python tests/benchmark_update.py                 # cql.py: kitchen and antmaze paper configs, CORL's CQL config, PointMaze
   python tests/benchmark_update.py --algo anchor --modes eager,default,reduce-overhead --device cuda
   python tests/benchmark_update.py --only corl --compile                        # eager and compiled
+  python tests/benchmark_update.py --only corl --compile --corl CORL/algorithms/offline/cql.py   # against CORL's own
   python tests/benchmark_update.py --project       # projected wall time of each domain's full online phase
   python tests/benchmark_update.py --project --only kitchen --modes eager,default,reduce-overhead --device cuda
   python tests/benchmark_update.py --eval kitchen-mixed --episodes 6 --eval-envs 2   # evaluation, 1 vs N workers
@@ -137,6 +138,73 @@ def benchmark(module, args, obs_dim: int, act_dim: int, device, seconds: float, 
         print(f"{label:56s} {1 / per_update:8.1f} updates/s  {flops / per_update / 1e9:7.1f} GFLOP/s  "
               f"plain bmm {flops / plain / 1e9:7.1f} GFLOP/s  fraction {plain / per_update:.2f}", flush=True)
     return per_update
+
+
+def corl_learner(path: str, obs_dim: int, act_dim: int, batch_size: int, device):
+    """One update of CORL's own CQL (algorithms/offline/cql.py of tinkoff-ai/CORL, given as path) at its config: 2
+    critics 3x256, actor 3x256, 10 + 10 + 10 CQL actions, importance sampling, SAC's actor loss (bc_steps 0), on a
+    batch drawn from a 100K buffer of uniform noise. Its imports that only its training script needs (d4rl, gym,
+    pyrallis, wandb) are stubbed; nothing of CORL is copied here."""
+    import importlib.util
+    import types
+
+    def stub_attribute(attr: str):  # pyrallis.wrap(): a decorator that changes nothing; gym.Env & co.: a type
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        return (lambda *a, **k: (lambda f: f)) if attr == "wrap" else object
+
+    for name in ("d4rl", "gym", "pyrallis", "wandb"):
+        if name not in sys.modules:
+            stub = types.ModuleType(name)
+            stub.__getattr__ = stub_attribute
+            sys.modules[name] = stub
+    spec = importlib.util.spec_from_file_location("corl_cql", path)
+    corl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(corl)
+    torch.manual_seed(0)
+    critics = [corl.FullyConnectedQFunction(obs_dim, act_dim, True, 3).to(device) for _ in range(2)]
+    actor = corl.TanhGaussianPolicy(obs_dim, act_dim, 1.0, orthogonal_init=True).to(device)
+    agent = corl.ContinuousCQL(
+        critic_1=critics[0], critic_1_optimizer=torch.optim.Adam(critics[0].parameters(), 3e-4),
+        critic_2=critics[1], critic_2_optimizer=torch.optim.Adam(critics[1].parameters(), 3e-4),
+        actor=actor, actor_optimizer=torch.optim.Adam(actor.parameters(), 1e-4), target_entropy=-float(act_dim),
+        bc_steps=0, cql_n_actions=10, cql_importance_sample=True, device=str(device))
+    n = 100_000
+    columns = [torch.rand(n, obs_dim, device=device) * 2 - 1, torch.rand(n, act_dim, device=device) * 2 - 1,
+               torch.rand(n, 1, device=device) * 2 - 1, torch.rand(n, obs_dim, device=device) * 2 - 1,
+               torch.zeros(n, 1, device=device)]
+
+    def learn():
+        indices = torch.randint(0, n, (batch_size,), device=device)
+        agent.train([column[indices] for column in columns])
+
+    return learn
+
+
+def against_corl(module, path: str, args, obs_dim: int, act_dim: int, device, seconds: float,
+                 modes: list[str]) -> None:
+    """CORL's own CQL update and this file's (each of modes) at CORL's config, timed turn about in this one
+    process (the same OpenMP policy and threads), the best of ROUNDS windows each."""
+    learners = {"CORL's own update (eager)": corl_learner(path, obs_dim, act_dim, args.batch_size, device)}
+    for mode in modes:
+        learners[f"{module.ALGO}.py {mode}"] = online_update(module, args, obs_dim, act_dim, device, mode)[1]
+    for learn in learners.values():  # warm-up (and compilation)
+        for _ in range(3):
+            learn()
+    best = {name: float("inf") for name in learners}
+    for _ in range(ROUNDS):
+        for name, learn in learners.items():
+            sync(device)
+            count, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds / ROUNDS or count < 2:
+                learn()
+                count += 1
+            sync(device)
+            best[name] = min(best[name], (time.perf_counter() - t0) / count)
+    corl_s = best["CORL's own update (eager)"]
+    for name, per_update in best.items():
+        print(f"corl config, {name:36s} {1 / per_update:8.1f} updates/s  {corl_s / per_update:5.2f}x CORL's eager",
+              flush=True)
 
 
 def env_step_seconds(task_name: str, steps: int = 300) -> float:
@@ -297,6 +365,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20, help="with --eval: episodes")
     p.add_argument("--acting", default=None, metavar="TASK", help="time an online step's order on TASK instead")
     p.add_argument("--steps", type=int, default=200, help="with --acting: online steps per order")
+    p.add_argument("--corl", default=None, metavar="PATH",
+                   help="with --only corl: CORL's algorithms/offline/cql.py, timed turn about with this file's update")
     p.add_argument("--layernorm", action="store_true",
                    help="time each config with LayerNorm and without, in turn, and print the ratio")
     a = p.parse_args()
@@ -342,6 +412,9 @@ def main() -> None:
         p.error(f"unknown config(s) {sorted(set(only) - set(configs))}: choose from {', '.join(configs)}")
     for name in only:
         args, obs_dim, act_dim = configs[name]
+        if name == "corl" and a.corl:
+            against_corl(module, a.corl, args, obs_dim, act_dim, device, a.seconds, modes)
+            continue
         for mode in modes:
             label = (f"{name} ({args.num_critics}x{list(args.critic_hidden)}, batch {args.batch_size})"
                      f"{'' if mode == 'eager' else ' ' + mode}")

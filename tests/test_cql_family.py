@@ -66,6 +66,19 @@ def test_every_file_has_the_sections_in_order():
         assert re.findall(r"^# ---- (.*) ----$", text, re.M) == BANNERS, algo
 
 
+def test_the_reading_part_fits_two_columns_of_a_side_by_side_diff():
+    """Above the run-bookkeeping banner (the method and the loop) no line is over 110 characters, so that `diff -y`
+    or an editor split of two files fits a laptop screen; main keeps its bookkeeping to the calls on Run."""
+    for algo in ALGO_FILES:
+        text = (ALGOS / f"{algo}.py").read_text()
+        reading = text[:text.index("# ---- run bookkeeping ----")].splitlines()
+        long = [(k + 1, len(line)) for k, line in enumerate(reading) if len(line) > 110]
+        assert not long, (algo, long)
+        main = text[text.index("def main("):text.index("# ---- run bookkeeping ----")]
+        for bookkeeping in ("guard.", "stop.", "restore_or_start(", "save_run_file(", "last_log"):
+            assert bookkeeping not in main, (algo, bookkeeping)
+
+
 def origin(algo, name, defined):
     """The file a definition comes from: up the BASE chain while the file neither owns it nor lacks it in its base."""
     while algo != "cql" and name not in OWN[algo] and name in defined[BASE[algo]]:
@@ -96,10 +109,11 @@ def test_no_file_defines_what_it_never_uses(algo):
 # its additions (its own preset table, the domains of its flags, its update without the CQL term in WSRL's plain and
 # high-UTD forms) are held to 100 lines. iql.py lacks the critic-shift
 # penalty and the CQL term (thesis §3.3 is CQL's) and has WSRL's IQL settings in its own preset table; wsrl.py its
-# online backup flag; each file the domains of its own flags.
+# online backup flag; each file the domains of its own flags. (iql: 460 -> 470 when the reading part was
+# wrapped at 110 columns, issue 48: its own preset lines break where cql.py's do not.)
 @pytest.mark.parametrize("base,other,limit,added_limit", [("cql", "anchor", 120, 120), ("cql", "calql", 160, 160),
                                                           ("cql", "sac", 440, 100), ("calql", "wsrl", 135, 135),
-                                                          ("cql", "porl", 130, 130), ("cql", "iql", 460, 345)])
+                                                          ("cql", "porl", 130, 130), ("cql", "iql", 470, 345)])
 def test_diff_against_the_base_file_stays_small(base, other, limit, added_limit):
     out = subprocess.run(["diff", str(ALGOS / f"{base}.py"), str(ALGOS / f"{other}.py")], capture_output=True,
                          text=True).stdout
