@@ -729,7 +729,7 @@ def main(args: Args) -> Path:
     print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, "
           f"act {act_dim}, device {device}, run dir {run_dir}", flush=True)
 
-    # agent, and the run's state: new, from --load-offline, or where --resume left off
+    # the agent and its update (compiled with --compile)
     agent = make_agent(args, obs_dim, act_dim, device)
     update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
     # online at --utd > 1, WSRL's high-UTD update: a critic step per minibatch, then one actor step
@@ -738,7 +738,7 @@ def main(args: Args) -> Path:
     # the pre-sample stage: critic steps alone, actor and temperature frozen
     presample_update = torch.compile(critic_step, mode=args.compile_mode) if args.compile else critic_step
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
-    # the run's state, logger and checkpoints (a SIGTERM stops it at a safe point, resumable)
+    # the run (its state, logger, checkpoints): a new one, or where --resume left off
     expected = architecture(args, obs_dim, act_dim)  # what a checkpoint must share with this run
     run = Run(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device, env, eval_env)
     if run.state is None:  # it had finished

@@ -558,13 +558,13 @@ def main(args: Args) -> Path:
     print(f"[{ALGO}] {args.env}: online from scratch, obs {obs_dim}, act {act_dim}, device {device}, "
           f"run dir {run_dir}", flush=True)
 
-    # agent, and the run's state: new, from --load-offline, or where --resume left off
+    # the agent and its update (compiled with --compile)
     agent = make_agent(args, obs_dim, act_dim, device)
     # at --utd > 1: WSRL's high-UTD update, utd critic steps on one batch's minibatches, then one actor step
     update_function = update_step if args.utd == 1 else high_utd_update_step
     update = torch.compile(update_function, mode=args.compile_mode) if args.compile else update_function
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
-    # the run's state, logger and checkpoints (a SIGTERM stops it at a safe point, resumable)
+    # the run (its state, logger, checkpoints): a new one, or where --resume left off
     expected = architecture(args, obs_dim, act_dim)  # what a checkpoint must share with this run
     run = Run(args, run_dir, agent, online_buffer, None, expected, device, env, eval_env)
     if run.state is None:  # it had finished
