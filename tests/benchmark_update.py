@@ -397,8 +397,10 @@ def main() -> None:
         # the antmaze paper config (Table C.1): 10 critics 4x256, actor 2x256, batch 512, max-target backup
         "antmaze": (module.preset("antmaze-large-diverse"), 31, 8),
         # CORL's CQL (algorithms/offline/cql.py) on kitchen's shapes: 2 critics 3x256, actor 3x256, batch 256, 10+10+10
+        # (its TD target takes one next action, and its logsumexp is importance-sampled: the same work as CORL's)
         "corl": (dataclasses.replace(module.preset("kitchen-mixed"), num_critics=2, critic_hidden=(256, 256, 256),
-                                     actor_hidden=(256, 256, 256), batch_size=256), 59, 9),
+                                     actor_hidden=(256, 256, 256), batch_size=256, max_target_backup=False,
+                                     cql_importance_sample=True), 59, 9),
         "pointmaze": (module.preset("pointmaze-medium"), 6, 2),
         # the pen-binary comparison bed (algos/grids/pen_binary_cpu.toml): 2 critics 2x128, actor 2x256, batch 256, 4+4+4
         "pen": (dataclasses.replace(module.preset("pen-binary"), num_critics=2, critic_hidden=(128, 128),
