@@ -820,12 +820,6 @@ def check_flags(args: Args) -> None:
 RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every", "log_every", "track", "wandb_project"}
 
 
-def passed_flags(argv: list[str]) -> set[str]:
-    """The Args fields named on the command line (--x-y, --x-y=v, --no-x-y)."""
-    names = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}
-    return {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in names}
-
-
 def resolve_args(argv: list[str] | None = None) -> Args:
     """Parse flags over the preset of --env, so that --help shows the values in force."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -859,7 +853,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
                    f"({', '.join(unknown)}): written by another version")
         for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
             config[key] = tuple(config[key]) if config[key] is not None else None
-        passed = passed_flags(argv)
+        named = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}  # --x-y[=v], --no-x-y
+        passed = {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in named}
         # a flag not passed keeps the run's value (its --threads too: another thread count is not bitwise)
         resumed = Args(**{**config, "resume": args.resume, **{k: getattr(args, k) for k in RESUME_FLAGS & passed}})
         changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
@@ -951,15 +946,10 @@ def write_atomic(content: bytes | str, path: Path) -> None:
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
-        refuse_if_no_space(e, path)
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):  # a full disk (or quota) in one line; any other error goes on up
+            refuse(f"no space left on the device of {path.parent} (writing {path.name}); free some, then continue "
+                   f"with --resume {path.parent}")
         raise
-
-
-def refuse_if_no_space(error: OSError, path: Path) -> None:
-    """A full disk (or quota) in one line naming the directory; any other error goes on up."""
-    if error.errno in (errno.ENOSPC, errno.EDQUOT):
-        refuse(f"no space left on the device of {path.parent} (writing {path.name}); free some, then continue "
-               f"with --resume {path.parent}")
 
 
 def check_free_space(run_dir: Path) -> None:
@@ -1010,16 +1000,6 @@ def run_config(run_dir: Path) -> dict | None:
     return config if ok else None
 
 
-def not_run_files(run_dir: Path) -> list[str]:
-    """What the folder holds that no run writes (the user's own files), which --overwrite must not touch."""
-    def written_by_a_run(path: Path) -> bool:
-        if path.name == "diagnostics" and path.is_dir() and not path.is_symlink():
-            return all(p.is_file() and SNAPSHOT_FILE.fullmatch(p.name) for p in path.iterdir())
-        return path.is_file() and not path.is_symlink() and RUN_FILE.fullmatch(path.name) is not None
-
-    return sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE and not written_by_a_run(p))
-
-
 def check_run_dir(args: Args) -> Path:
     """The run directory (--resume, --run-dir, or a new one under runs/), checked before anything loads: a place that
     cannot be written, or a --run-dir that already holds files (another run's, or the user's own), is refused in one
@@ -1047,8 +1027,14 @@ def check_run_dir(args: Args) -> Path:
 
 
 def check_replaceable(run_dir: Path, overwrite: bool) -> None:
-    """A --run-dir that holds files: refused unless they are all a run's and --overwrite says to replace them."""
-    others = not_run_files(run_dir)
+    """A --run-dir that holds files: refused unless they are all a run's and --overwrite says to replace them
+    (others: what no run writes, the user's own files, which --overwrite must not touch)."""
+    def written_by_a_run(path: Path) -> bool:
+        if path.name == "diagnostics" and path.is_dir() and not path.is_symlink():
+            return all(p.is_file() and SNAPSHOT_FILE.fullmatch(p.name) for p in path.iterdir())
+        return path.is_file() and not path.is_symlink() and RUN_FILE.fullmatch(path.name) is not None
+
+    others = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE and not written_by_a_run(p))
     shown = f"{', '.join(others[:3])}{' ...' if len(others) > 3 else ''}"
     if run_config(run_dir) is None:
         shown = shown or "its config.json is not one a run wrote"
@@ -1120,40 +1106,6 @@ def lengthen(args: Args, run_dir: Path, state: dict) -> None:
         refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
     write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
     print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
-
-
-class StopSignal:
-    """SIGTERM (Slurm's preemption, scancel) and SIGUSR1 (sbatch --signal=USR1@120, before the time limit) are noted;
-    at the run's next safe point (offline: after the update; online: at the end of the episode, as an environment's
-    state is not saved) it writes checkpoint.pt and exits with status 128 + the signal's number, and --resume
-    continues exactly where it stopped."""
-
-    def __init__(self, *opened):
-        self.received: int | None = None
-        self.opened = opened  # closed before the exit: the last scalars written, the evaluation workers ended
-        self.previous = {}
-        if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
-            for signum in (signal.SIGTERM, signal.SIGUSR1):
-                self.previous[signum] = signal.signal(signum, self.note)
-
-    def note(self, signum: int, frame) -> None:
-        self.received = signum
-
-    def at_safe_point(self, save, run_dir: Path, phase: str, step: int) -> None:
-        if self.received is None:
-            return
-        save("checkpoint.pt")
-        print(f"[{ALGO}] {signal.Signals(self.received).name}: stopped at {phase} step {step} with checkpoint.pt "
-              f"saved; continue with --resume {run_dir}", flush=True)
-        for opened in self.opened:
-            opened.close()
-        self.close()
-        raise SystemExit(128 + self.received)
-
-    def close(self) -> None:  # the handlers before the run's, back
-        for signum, handler in self.previous.items():
-            signal.signal(signum, handler)
-        self.previous = {}
 
 
 def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
@@ -1252,36 +1204,6 @@ def check_architecture(checkpoint: dict, path: Path | str, expected: dict, flag:
             else " (was config.json edited, or the checkpoint copied from another run?)"))
 
 
-class FiniteGuard:
-    """Stops a run at a non-finite loss without a host sync per update: update() ORs each loss's
-    non-finiteness into a flag on the device; check() reads the flags (every --log-every steps and before
-    anything is saved), so the run stops naming the loss and the steps it happened between, and nothing
-    trained after it reaches a checkpoint."""
-
-    def __init__(self, run_dir: Path, phase: str, step: int):
-        self.run_dir = run_dir
-        self.flags: torch.Tensor | None = None  # [losses] bool, on the device
-        self.names: list[str] = []
-        self.since = (phase, step)  # where the flags were last read
-
-    def update(self, losses: dict[str, torch.Tensor], phase: str, step: int) -> None:
-        if list(losses) != self.names:  # another update function's losses: settle the last ones first
-            self.check(phase, step)
-            self.names = list(losses)
-        bad = ~torch.isfinite(torch.stack([v.float() for v in losses.values()]))
-        self.flags = bad if self.flags is None else self.flags | bad
-
-    def check(self, phase: str, step: int) -> None:
-        if self.flags is not None and bool(self.flags.any()):  # the host sync, once per check
-            bad = [name for name, flag in zip(self.names, self.flags.tolist()) if flag]
-            checkpoint = self.run_dir / "checkpoint.pt"
-            last = str(checkpoint) if checkpoint.exists() else "none yet"
-            raise NonFiniteLoss(f"non-finite {', '.join(bad)} between {self.since[0]} step {self.since[1]} and {phase} "
-                                f"step {step}; stopped without saving what it trained. Last good checkpoint: {last} "
-                                f"(continue with --resume {self.run_dir})")
-        self.flags, self.since = None, (phase, step)
-
-
 def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                      offline_checkpoint: dict | None, expected: dict, device: torch.device) -> dict | None:
     """The run's state at its start: an interrupted run's from its checkpoint.pt (--resume: the agent, the online
@@ -1324,8 +1246,14 @@ class Run:
     """What main's loop calls of the bookkeeping: Run(...) starts the run or resumes it (state None: it had
     finished), updated(...) after each update, log(...) at every step, safe_point(...) where the run may stop,
     save(name) for the agent's files, end_offline() and finish(). It holds the run's state (phase, step, episode,
-    evaluations), the logger, the finite guard and the stop signal (SIGTERM / SIGUSR1: checkpoint.pt at the next
-    safe point, then exit); opened: what to close before the exit (the envs)."""
+    evaluations) and the logger; opened: what to close at the end or a stop (the envs). Two guards:
+    - a non-finite loss stops the run without a host sync per update: updated() ORs each loss's non-finiteness
+      into flags on the device, check_finite() reads them (every --log-every steps and before anything is saved),
+      naming the loss and the steps it happened between, so nothing trained after it reaches a checkpoint;
+    - SIGTERM (Slurm's preemption, scancel) and SIGUSR1 (sbatch --signal=USR1@120, before the time limit) are
+      noted; the next safe point (offline: after the update; online: at the end of the episode, as an
+      environment's state is not saved) writes checkpoint.pt and exits with status 128 + the signal's number,
+      and --resume continues exactly where it stopped."""
 
     def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                  offline_checkpoint: dict | None, expected: dict, device: torch.device, *opened):
@@ -1335,9 +1263,15 @@ class Run:
         if self.state is None:
             return
         self.logger = Logger(args, run_dir, self.state)
-        self.guard = FiniteGuard(run_dir, self.state["phase"], self.state["step"])
-        self.opened, self.stop = opened, StopSignal(self.logger, *opened)
+        self.opened = (self.logger, *opened)
         self.last_log, self.updates, self.losses = self.state["step"], 0, {}  # since the last --log-every line
+        self.flags: torch.Tensor | None = None  # [losses] bool, on the device: non-finite since the last check
+        self.loss_names, self.since = [], (self.state["phase"], self.state["step"])  # where flags were last read
+        self.received: int | None = None  # the signal to stop at
+        self.handlers = {}  # the handlers before the run's, put back at its end
+        if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
+            for signum in (signal.SIGTERM, signal.SIGUSR1):
+                self.handlers[signum] = signal.signal(signum, lambda signum, frame: setattr(self, "received", signum))
 
     def save(self, name: str) -> None:
         """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); any other name
@@ -1345,7 +1279,7 @@ class Run:
         a non-finite loss is saved."""
         state, agent, path = self.state, self.agent, self.run_dir / name
         state["train_time"] = self.logger.train_time()  # over every process of the run (Table C.2)
-        self.guard.check(state["phase"], state["step"])
+        self.check_finite(state["phase"], state["step"])
         written_by = {"algo": ALGO, "architecture": self.expected, "torch_version": torch.__version__}
         if name == "checkpoint.pt":
             device = self.online_buffer.columns["obs"].device
@@ -1356,19 +1290,33 @@ class Run:
             save_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
 
     def updated(self, losses: dict[str, torch.Tensor], phase: str, step: int, count: int) -> None:
-        """count gradient steps ran, the last one's losses (the guard sees each without a host sync)."""
-        self.guard.update(losses, phase, step)
+        """count gradient steps ran, the last one's losses (their non-finiteness flagged without a host sync)."""
+        if list(losses) != self.loss_names:  # another update function's losses: settle the last ones first
+            self.check_finite(phase, step)
+            self.loss_names = list(losses)
+        bad = ~torch.isfinite(torch.stack([v.float() for v in losses.values()]))
+        self.flags = bad if self.flags is None else self.flags | bad
         self.losses, self.updates = losses, self.updates + count
 
+    def check_finite(self, phase: str, step: int) -> None:
+        if self.flags is not None and bool(self.flags.any()):  # the host sync, once per check
+            bad = [name for name, flag in zip(self.loss_names, self.flags.tolist()) if flag]
+            checkpoint = self.run_dir / "checkpoint.pt"
+            last = str(checkpoint) if checkpoint.exists() else "none yet"
+            raise NonFiniteLoss(f"non-finite {', '.join(bad)} between {self.since[0]} step {self.since[1]} and {phase} "
+                                f"step {step}; stopped without saving what it trained. Last good checkpoint: {last} "
+                                f"(continue with --resume {self.run_dir})")
+        self.flags, self.since = None, (phase, step)
+
     def log(self, phase: str, step: int, updates_left: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
-        """Every --log-every steps (and at the offline phase's end): the guard's check, the last update's losses
+        """Every --log-every steps (and at the offline phase's end): the finite check, the last update's losses
         and the diagnostics in TensorBoard, the progress line; in between, a progress line on stdout every 30 s
         (the first within 15 s). updates_left: gradient steps still to run, for the ETA."""
         args = self.args
         total = args.offline_steps if phase == "offline" else args.online_steps
         env_steps = step - self.last_log if phase == "online" else 0
         if step % args.log_every == 0 or (phase == "offline" and step == total):
-            self.guard.check(phase, step)
+            self.check_finite(phase, step)
             if self.updates:
                 extra = diagnostics.log(self.agent, step) if diagnostics else {}
                 self.logger.scalars({**self.losses, **extra}, step)
@@ -1379,14 +1327,19 @@ class Run:
 
     def safe_point(self, phase: str, step: int) -> None:
         """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple),
-        and the stop, if a signal came."""
+        and the stop, if a signal came: checkpoint.pt, then the exit."""
         every, state = self.args.checkpoint_every, self.state
         if phase == "offline" and step % every == 0 and step < self.args.offline_steps:
             self.save("checkpoint.pt")
         if phase == "online" and step // every > state.get("checkpointed", 0) // every:
             state["checkpointed"] = step
             self.save("checkpoint.pt")
-        self.stop.at_safe_point(self.save, self.run_dir, phase, step)
+        if self.received is not None:
+            self.save("checkpoint.pt")
+            print(f"[{ALGO}] {signal.Signals(self.received).name}: stopped at {phase} step {step} with checkpoint.pt "
+                  f"saved; continue with --resume {self.run_dir}", flush=True)
+            self.close()
+            raise SystemExit(128 + self.received)
 
     def end_offline(self) -> None:
         """offline.pt, then the online phase's start in checkpoint.pt."""
@@ -1400,8 +1353,14 @@ class Run:
         self.save("final.pt")
         self.state["finished"] = True
         self.save("checkpoint.pt")
-        for closing in (self.logger, *self.opened, self.stop):
-            closing.close()
+        self.close()
+
+    def close(self) -> None:  # the logger and the envs closed, the signal handlers before the run's back
+        for opened in self.opened:
+            opened.close()
+        for signum, handler in self.handlers.items():
+            signal.signal(signum, handler)
+        self.handlers = {}
 
 
 def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:

@@ -284,17 +284,17 @@ def test_c2_counts_training_time_not_a_stop(tmp_path):
 def test_a_resumed_runs_train_time_excludes_the_stop(pointmaze_data, tmp_path, monkeypatch):
     import cql
 
-    at_safe_point = cql.StopSignal.at_safe_point
+    safe_point = cql.Run.safe_point
 
-    def sigterm_at_30(self, save, run_dir, phase, step):  # as a SIGTERM at offline step 30 would
+    def sigterm_at_30(self, phase, step):  # as a SIGTERM at offline step 30 would
         if (phase, step) == ("offline", 30):
             self.received = signal.SIGTERM
-        at_safe_point(self, save, run_dir, phase, step)
+        safe_point(self, phase, step)
 
-    monkeypatch.setattr(cql.StopSignal, "at_safe_point", sigterm_at_30)
+    monkeypatch.setattr(cql.Run, "safe_point", sigterm_at_30)
     with pytest.raises(SystemExit):
         cql.main(tiny_args(cql, tmp_path, "run"))
-    monkeypatch.setattr(cql.StopSignal, "at_safe_point", at_safe_point)
+    monkeypatch.setattr(cql.Run, "safe_point", safe_point)
     time.sleep(1.5)  # stopped
     run = cql.main(cql.resolve_args(["--resume", str(tmp_path / "run")]))
     rows = [line.split(",") for line in (run / "evals.csv").read_text().splitlines()]

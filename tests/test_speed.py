@@ -64,19 +64,19 @@ def test_a_run_with_eval_workers_has_the_evaluations_of_a_sequential_one(pointma
 def test_a_non_finite_loss_stops_the_run_before_anything_trained_after_it_is_saved(pointmaze_data, tmp_path,
                                                                                 monkeypatch, algo):
     module = importlib.import_module(algo)
-    guard_update = module.FiniteGuard.update
+    updated = module.Run.updated
     calls = {"n": 0}
 
-    def poisoned(self, losses, phase, step):  # the 45th update's first loss turns NaN
+    def poisoned(self, losses, phase, step, count):  # the 45th update's first loss turns NaN
         calls["n"] += 1
         if calls["n"] == 45:
             calls["at"] = (phase, step)
             losses = dict(losses)
             first = next(iter(losses))
             losses[first] = losses[first] * float("nan")
-        return guard_update(self, losses, phase, step)
+        return updated(self, losses, phase, step, count)
 
-    monkeypatch.setattr(module.FiniteGuard, "update", poisoned)
+    monkeypatch.setattr(module.Run, "updated", poisoned)
     extra = {"wsrl": dict(online_batch_size=64), "porl": dict(presample_steps=50)}.get(algo, {})
     with pytest.raises(module.NonFiniteLoss) as err:
         module.main(tiny_args(module, tmp_path, "nan", checkpoint_every=40, log_every=20, **extra))
@@ -126,9 +126,9 @@ def test_act_before_update_picks_each_action_before_the_previous_update(pointmaz
     module = importlib.import_module(algo)
     events = []
     monkeypatch.setattr(module, "evaluate", lambda *a, **k: (0.0, 0.0))  # only the training env's steps
-    real_step, real_update = data.TaskEnv.step, module.FiniteGuard.update
+    real_step, real_update = data.TaskEnv.step, module.Run.updated
     monkeypatch.setattr(data.TaskEnv, "step", lambda self, action: events.append("env") or real_step(self, action))
-    monkeypatch.setattr(module.FiniteGuard, "update",
+    monkeypatch.setattr(module.Run, "updated",
                         lambda self, *a: (events.append("update") if events else None) or real_update(self, *a))
     for name in ("Actor", "GaussianActor"):  # iql.py acts with its Gaussian actor
         if hasattr(module, name):
