@@ -5,10 +5,10 @@
 Each argument is an offline run directory (its config.json and offline.pt). On the run's own offline data
 (data.load_dataset, so Cal-QL's processing where the task has it):
   q: Q(s, a) of the dataset's actions (ensemble mean) against the Monte-Carlo return-to-go G(s, a) of the same
-     row (data.mc_returns, the run's gamma), and Q(s, pi(s)) of the policy's mean action against G at the
-     trajectories' first states. Cal-QL's argument (Nakamoto et al. 2023, §4): a CQL critic far below G has to
+     row (data.mc_returns, the run's gamma), over all rows and over the rows before a success (a sparse task's
+     r_neg steps), and Q(s, pi(s)) of the policy's mean action against the same G. Cal-QL's argument (Nakamoto et al. 2023, §4): a CQL critic far below G has to
      unlearn that pessimism online, and its actor follows the rising Q for a while, which is CQL's early drop.
-  std: (IQL, or any Gaussian actor) the learned action std, mean over the data's states, against the data's own
+  std: (IQL's runs) the learned action std, mean over the data's states, against the data's own
      spread per action dimension, and the noise its rollouts were made with (algos/make_dataset.py).
 Prints one table per check (markdown) and, with -o, writes them to a CSV.
 """
@@ -82,7 +82,9 @@ def correlation(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def q_check(run_dir: Path) -> dict:
-    """Q on the dataset's rows against their MC returns, and Q(s0, pi(s0)) against G at trajectory starts."""
+    """Q on the dataset's rows against their MC returns, over every row and over the rows that are not a success
+    step (sparse tasks: reward r_neg; there the critic's value is a guess about the future, not the reward), and
+    Q(s, pi(s)) of the policy's mean action against the same returns."""
     import data
 
     module, args, agent = load_offline_agent(run_dir)
@@ -90,15 +92,17 @@ def q_check(run_dir: Path) -> dict:
     task = data.get_task(args.env)
     returns = data.mc_returns(offline.rewards, offline.trajectory_ends, args.gamma, task.sparse_negative_reward)
     q_data = batched(lambda o, a: agent.critic(o, a).mean(0), offline.observations, offline.actions)  # [N]
-    starts = np.flatnonzero(np.r_[True, offline.trajectory_ends[:-1]])  # each trajectory's first row
-    s0 = offline.observations[starts]
-    q_policy = batched(lambda o: agent.critic(o, agent.actor.act(o, deterministic=True)).mean(0), s0)
+    q_policy = batched(lambda o: agent.critic(o, agent.actor.act(o, deterministic=True)).mean(0),
+                       offline.observations)  # [N]
     gap = q_data - returns
+    before = offline.rewards == task.sparse_negative_reward if task.sparse_negative_reward is not None else \
+        np.ones(len(returns), bool)  # the rows that are not a success step
     return {"run": str(run_dir), "algo": module.ALGO, "seed": args.seed, "rows": len(returns),
             "mc_return": float(returns.mean()), "q_data": float(q_data.mean()), "q_minus_mc": float(gap.mean()),
             "share_q_below_mc": float((gap < 0).mean()), "corr_q_mc": correlation(q_data, returns),
-            "mc_return_s0": float(returns[starts].mean()), "q_pi_s0": float(q_policy.mean()),
-            "q_data_s0": float(q_data[starts].mean())}
+            "rows_before_success": int(before.sum()), "mc_return_before": float(returns[before].mean()),
+            "q_minus_mc_before": float(gap[before].mean()), "share_below_before": float((gap[before] < 0).mean()),
+            "q_pi": float(q_policy.mean()), "q_pi_minus_mc": float((q_policy - returns).mean())}
 
 
 def std_check(run_dir: Path) -> dict:
@@ -138,13 +142,14 @@ def main(argv: list[str] | None = None) -> None:
     q_rows, std_rows = [], []
     for run_dir in args.runs:
         try:
-            algo = read_config(run_dir)["algo"]
-            (std_rows if algo == "iql" else q_rows).append((std_check if algo == "iql" else q_check)(run_dir))
+            q_rows.append(q_check(run_dir))
+            if read_config(run_dir)["algo"] == "iql":  # the one Gaussian actor whose std is learned apart
+                std_rows.append(std_check(run_dir))
         except metrics.RunError as e:
             raise SystemExit(f"error: {run_dir}: {e}")
     if q_rows:
         print(table(q_rows, ["algo", "seed", "mc_return", "q_data", "q_minus_mc", "share_q_below_mc", "corr_q_mc",
-                             "mc_return_s0", "q_data_s0", "q_pi_s0"]))
+                             "mc_return_before", "q_minus_mc_before", "share_below_before", "q_pi", "q_pi_minus_mc"]))
     if std_rows:
         print(table(std_rows, ["algo", "seed", "learned_std", "learned_std_min", "learned_std_max",
                                "data_action_std", "ratio"]))

@@ -38,10 +38,13 @@ def test_q_check_reads_the_checkpoints_critic_against_the_datas_mc_returns(tmp_p
                               data.get_task("pointmaze-umaze").sparse_negative_reward)
     assert row["algo"] == "cql" and row["rows"] == len(offline)
     assert row["mc_return"] == pytest.approx(float(returns.mean()), rel=1e-6)
-    assert row["q_data"] == pytest.approx(3.5) and row["q_pi_s0"] == pytest.approx(3.5)
+    assert row["q_data"] == pytest.approx(3.5) and row["q_pi"] == pytest.approx(3.5)
     assert row["q_minus_mc"] == pytest.approx(3.5 - float(returns.mean()), rel=1e-5)
     assert row["share_q_below_mc"] == pytest.approx(float((3.5 < returns).mean()))
     assert np.isnan(row["corr_q_mc"])  # a constant Q has no correlation with anything
+    before = offline.rewards == data.get_task("pointmaze-umaze").sparse_negative_reward
+    assert row["rows_before_success"] == before.sum() > 0
+    assert row["q_minus_mc_before"] == pytest.approx(3.5 - float(returns[before].mean()), rel=1e-5)
 
 
 def test_std_check_reads_iqls_learned_std_against_the_datas_spread(tmp_path, pointmaze_data, capsys):
