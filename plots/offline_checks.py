@@ -6,10 +6,11 @@ Each argument is an offline run directory (its config.json and offline.pt). On t
 (data.load_dataset, so Cal-QL's processing where the task has it):
   q: Q(s, a) of the dataset's actions (ensemble mean) against the Monte-Carlo return-to-go G(s, a) of the same
      row (data.mc_returns, the run's gamma), over all rows and over the rows before a success (a sparse task's
-     r_neg steps), and Q(s, pi(s)) of the policy's mean action against the same G. Cal-QL's argument (Nakamoto et al. 2023, §4): a CQL critic far below G has to
-     unlearn that pessimism online, and its actor follows the rising Q for a while, which is CQL's early drop.
-  std: (IQL's runs) the learned action std, mean over the data's states, against the data's own
-     spread per action dimension, and the noise its rollouts were made with (algos/make_dataset.py).
+     r_neg steps), and Q(s, pi(s)) of the policy's mean action against the same G. Cal-QL's argument (Nakamoto
+     et al. 2023, §4): a CQL critic far below G has to unlearn that pessimism online, and its actor follows the
+     rising Q for a while, which is CQL's early drop.
+  std: (IQL's runs) the learned action std, mean over the data's states, against the data's own spread per
+     action dimension.
 Prints one table per check (markdown) and, with -o, writes them to a CSV.
 """
 
@@ -55,7 +56,10 @@ def load_offline_agent(run_dir: Path):
     module = importlib.import_module(config["algo"])
     fields = {f.name for f in dataclasses.fields(module.Args)}
     args = module.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k in fields})
-    checkpoint = torch.load(run_dir / "offline.pt", map_location="cpu", weights_only=False)
+    try:
+        checkpoint = torch.load(run_dir / "offline.pt", map_location="cpu", weights_only=False)
+    except Exception as e:  # torch speaks of zip archives and pickles
+        raise metrics.RunError(f"offline.pt is not a readable checkpoint ({type(e).__name__}): a partial copy?") from None
     arch = checkpoint["architecture"]
     make = getattr(module, "make_iql_agent", None) or module.make_agent
     agent = make(args, arch["obs_dim"], arch["act_dim"], torch.device("cpu"))
@@ -135,6 +139,8 @@ def table(rows: list[dict], columns: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
+    import data
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="offline run directories (config.json, offline.pt)")
     parser.add_argument("-o", "--output", type=Path, help="a CSV of both checks' rows")
@@ -145,7 +151,7 @@ def main(argv: list[str] | None = None) -> None:
             q_rows.append(q_check(run_dir))
             if read_config(run_dir)["algo"] == "iql":  # the one Gaussian actor whose std is learned apart
                 std_rows.append(std_check(run_dir))
-        except metrics.RunError as e:
+        except (metrics.RunError, data.DatasetError) as e:  # a missing dataset says how to get it
             raise SystemExit(f"error: {run_dir}: {e}")
     if q_rows:
         print(table(q_rows, ["algo", "seed", "mc_return", "q_data", "q_minus_mc", "share_q_below_mc", "corr_q_mc",

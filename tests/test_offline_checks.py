@@ -68,3 +68,6 @@ def test_a_directory_without_an_offline_checkpoint_is_refused_in_one_line(tmp_pa
         offline_checks.main([str(tmp_path)])
     with pytest.raises(SystemExit, match="no readable config.json"):
         offline_checks.main([str(tmp_path / "nowhere")])
+    (tmp_path / "offline.pt").write_bytes(b"PK\x03\x04 cut short")
+    with pytest.raises(SystemExit, match="offline.pt is not a readable checkpoint"):
+        offline_checks.main([str(tmp_path)])
