@@ -49,8 +49,10 @@ def read_config(run_dir: Path) -> dict:
 
 
 def load_offline_agent(run_dir: Path):
-    """The run's module, Args, and its agent with offline.pt's weights, in eval mode."""
+    """The run's module, Args, its agent with offline.pt's weights (in eval mode) and its offline data."""
     import torch
+
+    import data
 
     config = read_config(run_dir)
     module = importlib.import_module(config["algo"])
@@ -66,7 +68,7 @@ def load_offline_agent(run_dir: Path):
     module.load_agent_state(agent, checkpoint["agent"])
     agent.actor.eval()
     agent.critic.eval()
-    return module, args, agent
+    return module, args, agent, data.load_dataset(args.env, args.dataset)
 
 
 def batched(fn, *arrays, size: int = 4096) -> np.ndarray:
@@ -85,14 +87,13 @@ def correlation(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(x, y)[0, 1]) if x.std() > 0 and y.std() > 0 else float("nan")
 
 
-def q_check(run_dir: Path) -> dict:
+def q_check(run_dir: Path, loaded) -> dict:
     """Q on the dataset's rows against their MC returns, over every row and over the rows that are not a success
     step (sparse tasks: reward r_neg; there the critic's value is a guess about the future, not the reward), and
     Q(s, pi(s)) of the policy's mean action against the same returns."""
     import data
 
-    module, args, agent = load_offline_agent(run_dir)
-    offline = data.load_dataset(args.env, args.dataset)
+    module, args, agent, offline = loaded  # load_offline_agent(run_dir)
     task = data.get_task(args.env)
     returns = data.mc_returns(offline.rewards, offline.trajectory_ends, args.gamma, task.sparse_negative_reward)
     q_data = batched(lambda o, a: agent.critic(o, a).mean(0), offline.observations, offline.actions)  # [N]
@@ -109,14 +110,11 @@ def q_check(run_dir: Path) -> dict:
             "q_pi": float(q_policy.mean()), "q_pi_minus_mc": float((q_policy - returns).mean())}
 
 
-def std_check(run_dir: Path) -> dict:
+def std_check(run_dir: Path, loaded) -> dict:
     """The actor's learned std on the data's states against the data's action spread, per action dimension."""
     import torch
 
-    import data
-
-    module, args, agent = load_offline_agent(run_dir)
-    offline = data.load_dataset(args.env, args.dataset)
+    module, args, agent, offline = loaded  # load_offline_agent(run_dir)
 
     def stds(o: torch.Tensor) -> torch.Tensor:
         return agent.actor(o)[1].exp().T  # (mean, log_std): [A, chunk]
@@ -148,9 +146,10 @@ def main(argv: list[str] | None = None) -> None:
     q_rows, std_rows = [], []
     for run_dir in args.runs:
         try:
-            q_rows.append(q_check(run_dir))
-            if read_config(run_dir)["algo"] == "iql":  # the one Gaussian actor whose std is learned apart
-                std_rows.append(std_check(run_dir))
+            loaded = load_offline_agent(run_dir)
+            q_rows.append(q_check(run_dir, loaded))
+            if loaded[0].ALGO == "iql":  # the one Gaussian actor whose std is learned apart
+                std_rows.append(std_check(run_dir, loaded))
         except (metrics.RunError, data.DatasetError) as e:  # a missing dataset says how to get it
             raise SystemExit(f"error: {run_dir}: {e}")
     if q_rows:

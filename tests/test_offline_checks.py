@@ -32,7 +32,7 @@ def test_q_check_reads_the_checkpoints_critic_against_the_datas_mc_returns(tmp_p
         state["critic"][heads[1]].fill_(3.5)
 
     rewrite_offline(run_dir, constant_q)
-    row = offline_checks.q_check(run_dir)
+    row = offline_checks.q_check(run_dir, offline_checks.load_offline_agent(run_dir))
     offline = data.load_dataset("pointmaze-umaze", None)
     returns = data.mc_returns(offline.rewards, offline.trajectory_ends, 0.99,
                               data.get_task("pointmaze-umaze").sparse_negative_reward)
@@ -53,7 +53,7 @@ def test_std_check_reads_iqls_learned_std_against_the_datas_spread(tmp_path, poi
 
     run_dir = iql.main(tiny_args(iql, tmp_path, "off", online_steps=0, std_parameterization="uniform"))
     rewrite_offline(run_dir, lambda state: state["actor"]["log_std"].fill_(float(np.log(0.3))))
-    row = offline_checks.std_check(run_dir)
+    row = offline_checks.std_check(run_dir, offline_checks.load_offline_agent(run_dir))
     offline = data.load_dataset("pointmaze-umaze", None)
     assert row["learned_std"] == pytest.approx(0.3, rel=1e-4) and row["learned_std_max"] == pytest.approx(0.3, rel=1e-4)
     assert row["data_action_std"] == pytest.approx(float(offline.actions.std(0).mean()), rel=1e-5)
