@@ -10,7 +10,9 @@ schedule: each is interpolated onto 50 points), for the columns that have runs o
 of the offline jobs that the runs loaded (their --load-offline directories). --profile PATH also draws
 the performance profile (rliable; Agarwal et al., NeurIPS 2021): per column, the share of its runs whose
 success at the end of the run exceeds tau, over every task's runs, with a 95 % stratified-bootstrap band.
---name LABEL NAME gives a column a method's name, --group TITLE COLUMN... draws a row of panels per group
+--eval-starts picks the evaluations drawn: fixed start states (the bed's, default), fresh ones (WSRL's), or both
+(each column's fresh-start curve dotted beside its fixed one; --profile reads the fixed). --name LABEL NAME gives a
+column a method's name, --group TITLE COLUMN... draws a row of panels per group
 of columns (each panel with its own legend), --reference COLUMN repeats one column, dashed, in every row:
   python plots/curves.py RUNS -o c.png --name "anchor beta0=1.0" ANCHOR --name "anchor beta0=0.0" no-KL \
       --group "ANCHOR and its ablation" ANCHOR no-KL --group baselines cql wsrl --reference ANCHOR
@@ -19,6 +21,7 @@ of columns (each panel with its own legend), --reference COLUMN repeats one colu
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -49,11 +52,13 @@ def on_common_steps(members: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.nd
     return np.array(common), np.stack([v[np.isin(s, common)] for s, v in members])
 
 
-def online_curves(runs: list[metrics.Run], names: dict[str, str] | None = None, factor: str | None = None) -> dict:
-    """(task, column) -> (steps, [seeds, points], the length of the online phase), in the columns' order."""
+def online_curves(runs: list[metrics.Run], names: dict[str, str] | None = None, factor: str | None = None,
+                  drawn: list[metrics.Run] | None = None) -> dict:
+    """(task, column) -> (steps, [seeds, points], the length of the online phase), in the columns' order; the
+    columns are those of runs, the curves those of drawn (default runs: --eval-starts both reads each kind apart)."""
     labels, order, _ = metrics.column_labels(runs, names, factor)
     groups, length = defaultdict(list), {}
-    for r in runs:
+    for r in runs if drawn is None else drawn:
         groups[(r.task, labels[r.dir])].append((r.steps, r.success))
         length[(r.task, labels[r.dir])] = r.online_steps
     keys = sorted(groups, key=lambda key: (key[0], order.index(key[1])))
@@ -93,22 +98,31 @@ def group_rows(groups: list[list[str]], columns: list[str], base: dict[str, str]
 
 
 def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict[str, str] | None = None,
-         groups: list[list[str]] | None = None, reference: str | None = None,
-         factor: str | None = None) -> dict[str, list[str]]:
+         groups: list[list[str]] | None = None, reference: str | None = None, factor: str | None = None,
+         fresh: list[metrics.Run] | None = None) -> dict[str, list[str]]:
     """Draw the figure; returns each panel's title and line labels (the tests read them).
 
     Without groups one row of panels (a panel per task, and the aggregate) holds every column, the legend
     beside the figure. With groups ([title, column, ...] each) a row per group holds its columns, the
-    reference column dashed in each row that lacks it, each panel with its own legend under it."""
+    reference column dashed in each row that lacks it, each panel with its own legend under it. fresh
+    (--eval-starts both): the same columns' fresh-start evaluations, dotted in the column's color beside its
+    fixed-start curve (solid; runs: the fixed-start readings, a run with only fresh ones in fresh alone)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    online = online_curves(runs, names, factor)
-    tasks = sorted({t for t, _ in online})
-    labels = list(dict.fromkeys(lab for _, lab in online))  # the columns' order
-    column, _, base = metrics.column_labels(runs, names, factor)
+    if fresh is not None:  # every run's columns, whichever kinds of starts it played
+        fixed_dirs = {r.dir for r in runs}
+        runs, drawn = runs + [r for r in fresh if r.dir not in fixed_dirs], runs
+        online = online_curves(runs, names, factor, drawn)
+        fresh_online = online_curves(runs, names, factor, fresh)
+    else:
+        online, fresh_online = online_curves(runs, names, factor), {}
+    column, order, base = metrics.column_labels(runs, names, factor)
+    keys = sorted({*online, *fresh_online}, key=lambda key: (key[0], order.index(key[1])))
+    tasks = sorted({t for t, _ in keys})
+    labels = list(dict.fromkeys(lab for _, lab in keys))  # the columns' order
     rows = group_rows(groups, labels, {column[d]: base[d] for d in column}, reference) if groups else [(None, labels)]
     colors = {lab: plt.cm.tab10(k % 10) for k, lab in enumerate(labels)}
     panels = tasks + (["all tasks (mean)"] if len(tasks) > 1 else [])
@@ -129,15 +143,15 @@ def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict
         drawn = members + ([reference] if reference and reference not in members else [])
         for col, panel in enumerate(panels):
             ax = axis(row, col)
-            for lab in drawn:
+            for lab, (kind, drawn_curves) in itertools.product(drawn, [("", online), (" fresh starts", fresh_online)]):
                 if panel in tasks:
-                    if (panel, lab) not in online:
+                    if (panel, lab) not in drawn_curves:
                         continue
-                    x, curves, _ = online[(panel, lab)]
+                    x, curves, _ = drawn_curves[(panel, lab)]
                 else:  # the aggregate: each task's curves on a common fraction-of-phase grid, then averaged
                     per_task = [np.stack([np.interp(grid, s / n, c, right=np.nan) for c in cs])
-                                for (t, lb), (s, cs, n) in online.items() if lb == lab and len(s) > 1]
-                    if len(per_task) < len(tasks):  # a column without every task has no aggregate
+                                for (t, lb), (s, cs, n) in drawn_curves.items() if lb == lab and len(s) > 1]
+                    if not per_task or len(per_task) < len(tasks):  # a column without every task has no aggregate
                         continue
                     seeds = min(len(c) for c in per_task)
                     x, curves = grid, np.mean([c[:seeds] for c in per_task], axis=0)
@@ -145,9 +159,9 @@ def plot(runs: list[metrics.Run], path: Path, offline: bool = False, names: dict
                 is_reference = lab not in members
                 # in a group the k-th member takes the k-th color, so a factor's levels look alike in every panel
                 color = "black" if is_reference else plt.cm.tab10(members.index(lab) % 10) if group else colors[lab]
-                ax.plot(x, mean, color=color, linestyle="--" if is_reference else "-",
-                        label=f"{lab} ({seeds_text(len(curves))})" + (" (reference)" if is_reference else ""))
-                ax.fill_between(x, low, high, color=color, alpha=0.1 if is_reference else 0.2, linewidth=0)
+                ax.plot(x, mean, color=color, linestyle=":" if kind else "--" if is_reference else "-",
+                        label=f"{lab}{kind} ({seeds_text(len(curves))})" + (" (reference)" if is_reference else ""))
+                ax.fill_between(x, low, high, color=color, alpha=0.1 if is_reference or kind else 0.2, linewidth=0)
             title = panel if group is None else f"{group}: {panel}"
             ax.set(title=title, xlabel="online env step" if panel in tasks else "fraction of the online phase",
                    ylabel="success rate", ylim=(-0.05, 1.05))
@@ -217,8 +231,9 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.json and evals.csv)")
     p.add_argument("-o", "--out", type=Path, required=True, help="image file to write (.png, .pdf, .svg)")
-    p.add_argument("--eval-starts", choices=list(metrics.EVAL_STARTS), default="fixed",
-                   help="which evaluations to draw: fixed start states (the bed's) or fresh ones (WSRL's)")
+    p.add_argument("--eval-starts", choices=[*metrics.EVAL_STARTS, "both"], default="fixed",
+                   help="which evaluations to draw: fixed start states (the bed's), fresh ones (WSRL's), or both "
+                        "(fresh dotted beside fixed, from the runs that played each)")
     p.add_argument("--offline", action="store_true", help="add the offline-phase curves of the loaded offline jobs")
     p.add_argument("--profile", type=Path, default=None, help="also write the performance profile to this image file")
     p.add_argument("--name", nargs=2, action="append", metavar=("LABEL", "NAME"),
@@ -233,9 +248,24 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     a = p.parse_args(argv)
     if a.reference and not a.group:
         p.error("--reference needs --group (without groups every column is in the one row already)")
-    runs = metrics.runs_from_arguments(a.runs, a.eval_starts)
+    fresh = None
+    if a.eval_starts == "both":  # a run is drawn on each kind of starts it played; one that played neither is said
+        runs, _ = metrics.load_runs(a.runs, "fixed")
+        fresh, _ = metrics.load_runs(a.runs, "fresh")
+        readable = {r.dir for r in runs + fresh}
+        for d in a.runs:
+            if Path(d) not in readable:
+                try:
+                    metrics.read_run(d)
+                except metrics.RunError as e:
+                    print(f"skipping {d}: {e}", file=sys.stderr)
+        if not readable:
+            raise SystemExit("no run directory with online evaluations among the arguments")
+    else:
+        runs = metrics.runs_from_arguments(a.runs, a.eval_starts)
     names = metrics.parse_names(a.name)
-    titles = plot(runs, a.out, offline=a.offline, names=names, groups=a.group, reference=a.reference, factor=a.factor)
+    titles = plot(runs, a.out, offline=a.offline, names=names, groups=a.group, reference=a.reference, factor=a.factor,
+                  fresh=fresh)
     print(f"wrote {a.out}: panels {', '.join(titles)}")
     if a.profile:
         titles["profile"] = plot_profile(runs, a.profile, names, a.factor)

@@ -181,6 +181,29 @@ def test_offline_curves_come_from_the_loaded_offline_jobs(tmp_path):
     assert steps.tolist() == [100, 200] and success.tolist() == [[0.1, 0.4]]
 
 
+def test_both_kinds_of_starts_draw_a_dotted_fresh_curve_beside_each_fixed_one(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    drawn, plot = {}, matplotlib.axes.Axes.plot  # every line's points and style, by label
+
+    def recording(ax, x, y, *rest, **keywords):
+        drawn[keywords["label"]] = (list(y), keywords["linestyle"])
+        return plot(ax, x, y, *rest, **keywords)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", recording)
+    both = write_run(tmp_path / "both")  # fixed starts CURVE, fresh ones its reverse (evals.csv as --eval-starts both)
+    lines = (both / "evals.csv").read_text().splitlines()
+    rows = [f"{row},{v},-2" for row, v in zip(lines[1:], CURVE[::-1])]
+    (both / "evals.csv").write_text("\n".join([lines[0] + ",fresh_success_rate,fresh_return", *rows]) + "\n")
+    fixed_only = write_run(tmp_path / "fixed", algo="iql")
+    panels = curves.main([str(both), str(fixed_only), str(tmp_path / "none"), "-o", str(tmp_path / "c.png"),
+                          "--eval-starts", "both"])
+    assert panels["pen-binary"] == ["cql (1 seed)", "cql fresh starts (1 seed)", "iql (1 seed)"]
+    assert drawn["cql (1 seed)"] == (CURVE, "-") and drawn["cql fresh starts (1 seed)"] == (CURVE[::-1], ":")
+    assert curves.main([str(both), "-o", str(tmp_path / "f.png"), "--eval-starts", "fresh"])["pen-binary"] == [
+        "cql (1 seed)"]
+
+
 def test_bootstrap_intervals_do_not_depend_on_numpy_global_rng():
     """rliable resamples a list of score arrays with np.random.choice: the interval must come from the seed alone
     (tables rebuilt from a clone print the committed intervals), and the global state must be given back."""
