@@ -169,13 +169,17 @@ def test_a_signal_to_the_process_group_reaches_the_run_not_its_evaluation_worker
     assert "SIGTERM: stopped at online step" in out and "Traceback" not in out, out[-2000:]
     resumed = run_cli(ALGOS / "cql.py", "--resume", run, env=env)
     assert resumed.returncode == 0 and (run / "final.pt").exists(), resumed.stderr[-2000:]
-    # the run itself keeps its signals (AsyncVectorEnv builds one env in it too), and a run that fails with its
-    # workers open still exits: they ignore SIGTERM, so multiprocessing's exit handler alone would wait on them
+    # the run itself keeps its signals (AsyncVectorEnv builds one env in it too; compared with what the run had
+    # before, which is not Python's default where the shell started pytest with SIGINT ignored, as nohup does), and
+    # a run that fails with its workers open still exits: they ignore SIGTERM, so multiprocessing's exit handler
+    # alone would wait on them
     failing = ("import signal, sys; sys.path.insert(0, sys.argv[1]); import data\n"
                "if __name__ == '__main__':\n"
+               "    kinds = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1)\n"
+               "    before = [signal.getsignal(s) for s in kinds]\n"
                "    envs = data.make_eval_env('pointmaze-umaze', 'minari', 2)\n"
-               "    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler\n"
-               "    assert signal.getsignal(signal.SIGTERM) == signal.getsignal(signal.SIGUSR1) == signal.SIG_DFL\n"
+               "    assert [signal.getsignal(s) for s in kinds] == before, before\n"
+               "    assert before[1:] == [signal.SIG_DFL, signal.SIG_DFL]\n"
                "    raise RuntimeError('a run that fails')\n")
     (tmp_path / "failing.py").write_text(failing)
     failed = run_cli(tmp_path / "failing.py", ALGOS, env=env)
