@@ -168,13 +168,15 @@ def as_flags(table: dict, where: str) -> list[str]:
     return out
 
 
-def algo_fields(algo: str) -> set[str]:
-    """The flags of an algorithm file (its Args fields, as --kebab-case), read without running it."""
+@functools.lru_cache(maxsize=None)
+def algo_fields(algo: str) -> frozenset[str]:
+    """The flags of an algorithm file (its Args fields, as --kebab-case), read without running it (once per file:
+    parsing it for each of a grid's jobs took most of a large grid's expansion)."""
     import ast
 
     tree = ast.parse((ALGOS_DIR / f"{algo}.py").read_text())
     args = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
-    return {n.target.id.replace("_", "-") for n in args.body if isinstance(n, ast.AnnAssign)}
+    return frozenset(n.target.id.replace("_", "-") for n in args.body if isinstance(n, ast.AnnAssign))
 
 
 @functools.lru_cache(maxsize=None)

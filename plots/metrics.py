@@ -303,10 +303,14 @@ def seed_summary(values: list[float]) -> dict:
 
 
 def iqm(scores: np.ndarray) -> float:
-    """Interquartile mean of all the scores: rliable's (scipy's trim_mean, floor(n/4) cut from each end)."""
-    from rliable import metrics as rlm
-
-    return float(rlm.aggregate_iqm(np.asarray(scores, dtype=float).ravel()))
+    """Interquartile mean of all the scores: rliable's aggregate_iqm, which is scipy's trim_mean (floor(n/4) cut
+    from each end), computed as it does (the same partition, then the mean: the same float), without its per-call
+    overhead, which dominated every bootstrap (2,000 replicates per cell; tests/test_plots.py checks the equality)."""
+    scores = np.asarray(scores, dtype=float).ravel()
+    if not len(scores):
+        return math.nan
+    cut = int(0.25 * len(scores))
+    return float(np.mean(np.partition(scores, (cut, len(scores) - cut - 1))[cut:len(scores) - cut], axis=0))
 
 
 @contextlib.contextmanager

@@ -1,5 +1,6 @@
 import glob
 import os
+import subprocess
 import sys
 import tempfile
 import warnings
@@ -77,3 +78,32 @@ def pointmaze_data(minari_cache):
 
     make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=2000, seed=0)
     return minari_cache
+
+
+class Beside:
+    """A run in the background, its output in a log file: the uninterrupted run of a kill or signal test runs beside
+    the interrupted one (a run is the same run under any load: one thread, no clock in its numbers)."""
+
+    def __init__(self, argv, env, log: Path):
+        self.log = log
+        with open(log, "w") as out:
+            self.proc = subprocess.Popen(argv, env=env, stdout=out, stderr=subprocess.STDOUT)
+
+    def finish(self) -> None:
+        assert self.proc.wait(timeout=HANG_S) == 0, self.log.read_text()[-2000:]
+
+
+@pytest.fixture
+def beside(tmp_path):
+    """beside(argv, env) starts a Beside run; one still running when the test ends (it failed) is killed."""
+    started = []
+
+    def start(argv, env):
+        started.append(Beside(argv, env, tmp_path / f"beside{len(started)}.log"))
+        return started[-1]
+
+    yield start
+    for run in started:
+        if run.proc.poll() is None:
+            run.proc.kill()
+            run.proc.wait()

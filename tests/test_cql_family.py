@@ -157,13 +157,13 @@ def assert_same_tensors(a, b, where=""):
 
 @pytest.mark.parametrize("algo,kill_phase,flags", [("cql", "offline", ()), ("sac", "online", ("--act-before-update",))]
                          + [(algo, "online", ()) for algo in ALGO_FILES])
-def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, kill_phase, flags):
+def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, beside, algo, kill_phase, flags):
     """Killed and resumed, a run writes the uninterrupted run's evals.csv and ends with its weights, bit for bit
     (at these sizes every evaluation is success 0, so evals.csv alone cannot see a diverged run). With
     --act-before-update no picked action is pending at a checkpoint (they are written at episode ends)."""
     env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
     full = tmp_path / "full"
-    subprocess.run(_cli(algo, full, *flags), env=env, check=True, capture_output=True, timeout=HANG_S)
+    uninterrupted = beside(_cli(algo, full, *flags), env)
     killed = tmp_path / "killed"
     proc = subprocess.Popen(_cli(algo, killed, *flags), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     checkpoint = killed / "checkpoint.pt"
@@ -183,6 +183,7 @@ def test_resume_after_kill_gives_the_same_run(pointmaze_data, tmp_path, algo, ki
     assert 0 < state["step"] < (300 if kill_phase == "offline" else 700)
     subprocess.run([sys.executable, str(ALGOS / f"{algo}.py"), "--resume", str(killed)], env=env, check=True,
                    capture_output=True, timeout=HANG_S)
+    uninterrupted.finish()
     assert read_evals(killed) == read_evals(full)
     final = [torch.load(run / "final.pt", weights_only=False)["agent"] for run in (full, killed)]
     assert_same_tensors(*final)

@@ -217,6 +217,17 @@ def test_bootstrap_intervals_do_not_depend_on_numpy_global_rng():
     assert results[0] == results[1]
 
 
+def test_iqm_is_rliables_to_the_last_bit():
+    """metrics.iqm computes rliable's aggregate_iqm (scipy's trim_mean) itself, for speed: the same float."""
+    from rliable import metrics as rlm
+
+    rng = np.random.default_rng(0)
+    for n in [*range(1, 40), 100, 257]:
+        for scores in (rng.random(n), rng.integers(0, 21, n) / 20, rng.random((n, 3))):  # [runs] or [runs, tasks]
+            assert metrics.iqm(scores) == float(rlm.aggregate_iqm(scores)), (n, scores)
+    assert metrics.iqm(np.array([0.1, 0.9, 0.5, 0.2])) == pytest.approx(0.35)  # the middle two of four
+
+
 def test_rliable_estimators_on_known_scores(tmp_path):
     better, worse = np.array([[0.9], [0.8], [0.7]]), np.array([[0.1], [0.2], [0.3]])  # [runs, tasks]
     assert metrics.probability_of_improvement(better, worse)["p"] == 1.0

@@ -125,14 +125,14 @@ def test_resume_takes_only_the_flags_it_can_honour(pointmaze_data, tmp_path, no_
 
 @pytest.mark.parametrize("algo,phase,signum,lengthen", [("cql", "offline", signal.SIGTERM, False),
                                                         ("anchor", "online", signal.SIGUSR1, True)])
-def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data, tmp_path, algo, phase, signum,
-                                                                  lengthen):
+def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data, tmp_path, beside, algo, phase,
+                                                                  signum, lengthen):
     """Signalled mid-phase, the run checkpoints at its next safe point and exits 128 + signal; resumed (and, online,
     lengthened from 500 to 700 steps with --online-steps), it ends with the uninterrupted run's weights, bit for bit."""
     env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
     long = ["--offline-steps", "1500"] if phase == "offline" else []
     full = tmp_path / "full"
-    subprocess.run(_cli(algo, full, *long), env=env, check=True, capture_output=True, timeout=HANG_S)
+    uninterrupted = beside(_cli(algo, full, *long), env)
     stopped = tmp_path / "stopped"
     proc = subprocess.Popen(_cli(algo, stopped, *long, *(["--online-steps", "500"] if lengthen else [])), env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -149,6 +149,7 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
     resumed = run_cli(ALGOS / f"{algo}.py", "--resume", stopped, *(["--online-steps", "700"] if lengthen else []),
                       env=env)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
+    uninterrupted.finish()
     assert read_evals(stopped) == read_evals(full)
     assert_same_tensors(*[torch.load(run / "final.pt", weights_only=False)["agent"] for run in (full, stopped)])
 

@@ -33,7 +33,7 @@ offline-steps = 60
 offline-eval-every = 30
 [online]
 online-steps = {online_steps}
-eval-every = 60
+eval-every = {eval_every}
 [algo.cql]
 cql-n-actions = 2
 warmup-steps = 40
@@ -45,11 +45,11 @@ warmup-steps = 40
 """
 
 
-def write_grid(tmp_path, algos=("cql", "anchor"), online_steps=120, checkpoint_every=30):
+def write_grid(tmp_path, algos=("cql", "anchor"), online_steps=120, checkpoint_every=30, eval_every=60):
     tmp_path.mkdir(parents=True, exist_ok=True)
     path = tmp_path / "grid.toml"
     path.write_text(TINY_GRID.format(root=tmp_path / "runs", algos=list(algos), online_steps=online_steps,
-                                     checkpoint_every=checkpoint_every).replace("'", '"'))
+                                     checkpoint_every=checkpoint_every, eval_every=eval_every).replace("'", '"'))
     return path
 
 
@@ -203,8 +203,10 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     assert stamps == {p: p.stat().st_mtime_ns for p in tmp_path.glob("runs/pointmaze-umaze/**/*")
                       if p.is_file()}  # no run file written or added
 
-    # a longer SAC run; the sweep is stopped (SIGTERM to it alone) once the run has saved a checkpoint
-    grid = write_grid(tmp_path / "sac", algos=("sac",), online_steps=4000, checkpoint_every=100)
+    # a longer SAC run (2,000 steps: its sweep is stopped by step 800 or so, at the first checkpoint past step 100, an
+    # episode end of at most 300 steps, then 1 s); the sweep is stopped (SIGTERM to it alone) once the run has saved a
+    # checkpoint
+    grid = write_grid(tmp_path / "sac", algos=("sac",), online_steps=2000, checkpoint_every=100, eval_every=500)
     run_dir = sweep.load_grid(grid)[0].run_dir
     proc, run_pid = sweep_until_a_checkpoint(grid, run_dir, stdout=subprocess.PIPE)
     proc.send_signal(signal.SIGTERM)
@@ -252,7 +254,7 @@ def test_a_failed_run_shows_its_own_error_and_a_locked_run_is_not_resumed(pointm
 
 def test_a_sweep_killed_with_sigkill_leaves_no_run_behind(pointmaze_data, tmp_path):
     """kill -9 of the sweep: its run notices, checkpoints at its next safe point and exits; the relaunch resumes it."""
-    grid = write_grid(tmp_path, algos=("sac",), online_steps=6000, checkpoint_every=100)
+    grid = write_grid(tmp_path, algos=("sac",), online_steps=2000, checkpoint_every=100, eval_every=500)  # as above
     run_dir = sweep.load_grid(grid)[0].run_dir
     proc, run_pid = sweep_until_a_checkpoint(grid, run_dir, stdout=subprocess.DEVNULL)
     proc.kill()
