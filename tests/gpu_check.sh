@@ -40,9 +40,10 @@ if [ -n "$smoke" ]; then
   kitchen_domain=pointmaze
   graph_flags=  # compiling takes minutes on a CPU, and captures no graph there
   small="--batch-size 32"  # so that the short online phases fill a batch (the runs refuse flags that never update)
+  dataset_size="--num-transitions 5000"  # the toy runs read a few thousand transitions: a 100K build is 30 s here
 else
   device=cuda seconds=4 steps=300 online=20000 offline=2000 modes=eager,default,reduce-overhead configs=kitchen,antmaze
-  kitchen=kitchen acting=kitchen-mixed graph_flags="--compile --compile-mode reduce-overhead" small=
+  kitchen=kitchen acting=kitchen-mixed graph_flags="--compile --compile-mode reduce-overhead" small= dataset_size=
   kitchen_domain=kitchen
 fi
 
@@ -73,7 +74,7 @@ for part in $parts; do
     acting) run_part 45 "anchor.py online step order: does acting wait for the update?" \
               $bench --algo anchor --acting $acting --steps $steps ;;
     pointmaze-run)
-      run_part 30 "PointMaze U-maze dataset" $py algos/make_dataset.py pointmaze-umaze
+      run_part 30 "PointMaze U-maze dataset" $py algos/make_dataset.py pointmaze-umaze $dataset_size
       run_part 180 "anchor.py, PointMaze U-maze, $offline offline updates + $online online steps (eager)" \
         $py algos/anchor.py --env pointmaze-umaze --device $device --offline-steps $offline --online-steps $online \
         --warmup-steps $((online / 10)) $small --log-every 2000 --run-dir "$work/anchor-pointmaze"
@@ -82,7 +83,7 @@ for part in $parts; do
     anchor-updates) run_part 240 "anchor.py update step" $bench --algo anchor --only $configs --modes $modes ;;
     graph-run)
       [ -d "$MINARI_DATASETS_PATH/generated/pointmaze-umaze-v0" ] ||
-        run_part 30 "PointMaze U-maze dataset" $py algos/make_dataset.py pointmaze-umaze
+        run_part 30 "PointMaze U-maze dataset" $py algos/make_dataset.py pointmaze-umaze $dataset_size
       # shellcheck disable=SC2086
       run_part 200 "anchor.py, PointMaze U-maze, $graph_flags --act-before-update" $py algos/anchor.py \
         --env pointmaze-umaze --device $device --offline-steps $((offline / 2)) --online-steps $((online / 4)) \

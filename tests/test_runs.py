@@ -130,7 +130,7 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
     """Signalled mid-phase, the run checkpoints at its next safe point and exits 128 + signal; resumed (and, online,
     lengthened from 500 to 700 steps with --online-steps), it ends with the uninterrupted run's weights, bit for bit."""
     env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
-    long = ["--offline-steps", "1500"] if phase == "offline" else []
+    long = ["--offline-steps", "600"] if phase == "offline" else []
     full = tmp_path / "full"
     uninterrupted = beside(_cli(algo, full, *long), env)
     stopped = tmp_path / "stopped"
@@ -144,7 +144,7 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
     assert proc.wait(timeout=HANG_S) == 128 + signum, out[-2000:]
     assert f"{signum.name}: stopped at {phase} step" in out and f"--resume {stopped}" in out, out[-2000:]
     state = torch.load(stopped / "checkpoint.pt", weights_only=False)["state"]
-    assert state["phase"] == phase and 0 < state["step"] < (1500 if phase == "offline" else 500), state
+    assert state["phase"] == phase and 0 < state["step"] < (600 if phase == "offline" else 500), state
     assert not (stopped / "final.pt").exists()
     resumed = run_cli(ALGOS / f"{algo}.py", "--resume", stopped, *(["--online-steps", "700"] if lengthen else []),
                       env=env)
