@@ -2,6 +2,7 @@
 
 import ast
 import dataclasses
+import functools
 import importlib
 import math
 import os
@@ -45,16 +46,25 @@ OWN = {
             "gaussian_kl", "kl_weight_schedule", "main"},
 }
 
+@functools.lru_cache(maxsize=None)
 def definitions(algo):
     """Top-level functions, classes and constants of algos/{algo}.py: name -> source, and the names it reads."""
     text = (ALGOS / f"{algo}.py").read_text()
     tree = ast.parse(text)
+    lines = text.encode().splitlines(keepends=True)
+
+    def source(node):  # ast.get_source_segment's text (offsets in UTF-8 bytes), without its split of the file per call
+        chunk = lines[node.lineno - 1:node.end_lineno]
+        chunk[-1] = chunk[-1][:node.end_col_offset]
+        chunk[0] = chunk[0][node.col_offset:]
+        return b"".join(chunk).decode()
+
     defined = {}
     for node in tree.body:
         if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
-            defined[node.name] = ast.get_source_segment(text, node)
+            defined[node.name] = source(node)
         elif isinstance(node, ast.Assign):
-            defined.update({t.id: ast.get_source_segment(text, node) for t in node.targets if isinstance(t, ast.Name)})
+            defined.update({t.id: source(node) for t in node.targets if isinstance(t, ast.Name)})
     read = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)}
     read |= {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
     return defined, read
