@@ -171,7 +171,7 @@ def test_a_signal_to_the_process_group_reaches_the_run_not_its_evaluation_worker
     resumed = run_cli(ALGOS / "cql.py", "--resume", run, env=env)
     assert resumed.returncode == 0 and (run / "final.pt").exists(), resumed.stderr[-2000:]
     # the run itself keeps its signals (AsyncVectorEnv builds one env in it too; compared with what the run had
-    # before, which is not Python's default where the shell started pytest with SIGINT ignored, as nohup does), and
+    # before, which is not Python's default where pytest started with SIGINT ignored, as a script's background job), and
     # a run that fails with its workers open still exits: they ignore SIGTERM, so multiprocessing's exit handler
     # alone would wait on them
     failing = ("import signal, sys; sys.path.insert(0, sys.argv[1]); import data\n"
