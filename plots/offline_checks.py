@@ -90,10 +90,10 @@ def correlation(x: np.ndarray, y: np.ndarray) -> float:
 def q_check(run_dir: Path, loaded) -> dict:
     """Q on the dataset's rows against their MC returns, over every row and over the rows that are not a success
     step (sparse tasks: reward r_neg; there the critic's value is a guess about the future, not the reward), and
-    Q(s, pi(s)) of the policy's mean action against the same returns."""
+    Q(s, pi(s)) of the policy's mean action against the same returns. loaded: load_offline_agent(run_dir)."""
     import data
 
-    module, args, agent, offline = loaded  # load_offline_agent(run_dir)
+    module, args, agent, offline = loaded
     task = data.get_task(args.env)
     returns = data.mc_returns(offline.rewards, offline.trajectory_ends, args.gamma, task.sparse_negative_reward)
     q_data = batched(lambda o, a: agent.critic(o, a).mean(0), offline.observations, offline.actions)  # [N]
@@ -111,10 +111,11 @@ def q_check(run_dir: Path, loaded) -> dict:
 
 
 def std_check(run_dir: Path, loaded) -> dict:
-    """The actor's learned std on the data's states against the data's action spread, per action dimension."""
+    """The actor's learned std on the data's states against the data's action spread, per action dimension.
+    loaded: load_offline_agent(run_dir)."""
     import torch
 
-    module, args, agent, offline = loaded  # load_offline_agent(run_dir)
+    module, args, agent, offline = loaded
 
     def stds(o: torch.Tensor) -> torch.Tensor:
         return agent.actor(o)[1].exp().T  # (mean, log_std): [A, chunk]
