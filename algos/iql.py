@@ -766,10 +766,9 @@ DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, wh
 
 
 def refuse(message: str) -> NoReturn:
-    """Bad input: one line on stderr and tyro's exit status 2 (every refusal), before anything is loaded or written
-    where it can be known then."""
+    """Bad input: one line on stderr, exit status 2 as tyro's; the SystemExit carries the message for a caller."""
     print(f"error: {message}", file=sys.stderr)
-    refusal = SystemExit(message)  # the message for a caller that catches it; the exit status stays 2
+    refusal = SystemExit(message)
     refusal.code = 2
     raise refusal
 
@@ -788,18 +787,16 @@ def check_domains(args: Args) -> None:
     """Every numeric flag inside its domain (each value of a tuple, and a tuple not empty: a network of no
     hidden layer is not one of the thesis's), or a one-line refusal."""
     for name, domain in flag_domains().items():
-        value = getattr(args, name)
+        value, flag, (test, allowed) = getattr(args, name), f"--{name.replace('_', '-')}", DOMAIN_TESTS[domain]
         if value == ():
-            refuse(f"--{name.replace('_', '-')}: needs at least one value")
+            refuse(f"{flag}: needs at least one value")
         values = value if isinstance(value, tuple) else () if value is None else (value,)
-        test, allowed = DOMAIN_TESTS[domain]
         if not all(test(v) for v in values):
-            shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
-            refuse(f"--{name.replace('_', '-')} {shown}: must be {allowed}")
+            refuse(f"{flag} {' '.join(map(str, value)) if isinstance(value, tuple) else value}: must be {allowed}")
     maze = data.get_task(args.env).maze  # a maze cell's domain: the free cells of the task's maze
-    if not maze and (args.maze_start or args.maze_goal):
-        refuse(f"--maze-start / --maze-goal: task {args.env!r} has no maze (they apply to pointmaze and antmaze)")
-    if maze and (args.maze_start or args.maze_goal):
+    if args.maze_start or args.maze_goal:
+        if not maze:
+            refuse(f"--maze-start / --maze-goal: task {args.env!r} has no maze (they apply to pointmaze and antmaze)")
         try:
             data.with_start_and_goal(maze, args.maze_start, args.maze_goal)
         except ValueError as e:
@@ -823,12 +820,9 @@ RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every
 def resolve_args(argv: list[str] | None = None) -> Args:
     """Parse flags over the preset of --env, so that --help shows the values in force."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    env = Args.env
-    for k, a in enumerate(argv):
-        if a == "--env" and k + 1 < len(argv):
-            env = argv[k + 1]
-        elif a.startswith("--env="):
-            env = a.split("=", 1)[1]
+    envs = [a[6:] if a.startswith("--env=") else argv[k + 1] for k, a in enumerate(argv)
+            if a.startswith("--env=") or (a == "--env" and k + 1 < len(argv))]
+    env = envs[-1] if envs else Args.env  # the last one, as tyro takes it
     if env not in data.TASKS:
         refuse(data.unknown_task(env))
     args = absolute_paths(parse_flags(argv, preset(env)))
@@ -885,8 +879,7 @@ def parse_flags(argv: list[str], default: Args) -> Args:
 
 
 def absolute_paths(args: Args) -> Args:
-    """--dataset files and --load-offline as absolute paths, so that config.json names what a --resume from another
-    folder finds (a Minari id stays as it is)."""
+    """--dataset files and --load-offline absolute, so that a --resume from another folder finds them (not a Minari id)."""
     paths = {}
     dataset = getattr(args, "dataset", None)
     if dataset and (dataset.endswith((".hdf5", ".h5", ".npy")) or ".npy," in dataset):
@@ -936,9 +929,14 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
-def write_atomic(content: bytes | str, path: Path) -> None:
+def write_atomic(content: bytes | str | dict, path: Path) -> None:
     """Written to a temporary file renamed over path: a kill leaves the last complete file, a full disk nothing
-    partial and one line saying so."""
+    partial and one line saying so. A dict is torch.save-d through memory first, so that a full disk is the OS's own
+    error (torch's zip writer reports it as an offset mismatch)."""
+    if isinstance(content, dict):
+        buffer = io.BytesIO()
+        torch.save(content, buffer)
+        content = buffer.getvalue()
     tmp = path.with_suffix(".tmp")
     try:
         with open(tmp, "wb" if isinstance(content, bytes) else "w") as f:
@@ -961,14 +959,6 @@ def check_free_space(run_dir: Path) -> None:
     if free < needed:
         refuse(f"only {free / 2**20:.1f} MiB left on the device of {run_dir} (this run needs {needed / 2**20:.0f} MiB "
                f"to checkpoint safely); free some, then continue with --resume {run_dir}")
-
-
-def save_atomic(obj: dict, path: Path) -> None:
-    """torch.save through memory, so that a full disk is the OS's own error (torch's zip writer reports it as an
-    offset mismatch), then write_atomic."""
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    write_atomic(buffer.getvalue(), path)
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
@@ -1124,18 +1114,15 @@ def agent_state(agent: Agent) -> dict:
 
 
 def load_agent_state(agent: Agent, state: dict) -> None:
-    if "temperature_param" not in state:
-        refuse("a checkpoint written before the agent followed WSRL's (a critic head shared by the members, "
-               "a softplus temperature): start it again with this version")
-    try:
+    try:  # check_architecture compared the sizes; this catches a checkpoint of an older version, which records none
         for k, m in agent.modules().items():
             m.load_state_dict(state[k])
-    except (KeyError, RuntimeError, ValueError) as e:  # a checkpoint that records no architecture (older versions)
+        with torch.no_grad():
+            agent.temperature_param.copy_(state["temperature_param"])
+            agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
+    except (KeyError, RuntimeError, ValueError) as e:
         refuse(f"the checkpoint's networks do not fit this run's ({str(e).strip().splitlines()[0][:160]}): give one "
-               "written with these sizes, or start again")
-    with torch.no_grad():
-        agent.temperature_param.copy_(state["temperature_param"])
-        agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
+               "written with these sizes (by this version), or start again")
 
 
 def read_checkpoint(path: Path | str, flag: str) -> dict:
@@ -1182,9 +1169,6 @@ def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> d
         made_by = f"{checkpoint['algo']}.py" if "algo" in checkpoint else "an algos/ file older than the 'algo' entry"
         refuse(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining "
                f"of {' or '.join(f'{a}.py' for a in starts_from)}: pass an offline.pt of one of them")
-    if "temperature_param" not in checkpoint["agent"]:
-        refuse(f"--load-offline {path}: written before the agent followed the thesis's code (WSRL's critic "
-               "head shared by the members, softplus temperature, update order): pretrain again with this version")
     return checkpoint
 
 
@@ -1283,11 +1267,11 @@ class Run:
         written_by = {"algo": ALGO, "architecture": self.expected, "torch_version": torch.__version__}
         if name == "checkpoint.pt":
             device = self.online_buffer.columns["obs"].device
-            save_atomic({"agent": agent_state(agent), "online_buffer": self.online_buffer.state_dict(),
-                         "torch_rng": torch.get_rng_state(), "state": state, **written_by,
-                         "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
+            write_atomic({"agent": agent_state(agent), "online_buffer": self.online_buffer.state_dict(),
+                          "torch_rng": torch.get_rng_state(), "state": state, **written_by,
+                          "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
         else:
-            save_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
+            write_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
 
     def updated(self, losses: dict[str, torch.Tensor], phase: str, step: int, count: int) -> None:
         """count gradient steps ran, the last one's losses (their non-finiteness flagged without a host sync)."""
@@ -1436,8 +1420,8 @@ class CriticDiagnostics:
         """Actor and critic at online step t (Q_t, pi_t of SQOR / SQOG), on the --snapshot-every schedule."""
         if step % self.args.snapshot_every == 0 and step <= self.args.snapshot_until:
             (self.run_dir / "diagnostics").mkdir(exist_ok=True)
-            save_atomic({"step": step, "actor": agent.actor.state_dict(), "critic": agent.critic.state_dict()},
-                        self.run_dir / "diagnostics" / f"step_{step}.pt")
+            write_atomic({"step": step, "actor": agent.actor.state_dict(), "critic": agent.critic.state_dict()},
+                         self.run_dir / "diagnostics" / f"step_{step}.pt")
 
 
 def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest,
@@ -1474,21 +1458,16 @@ class Logger:
         if not args.resume:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                 f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
-        self.evals_path = run_dir / "evals.csv"
-        self.eval_starts = args.eval_starts
+        fresh = ["fresh_success_rate", "fresh_return"] if args.eval_starts != "fixed" else []
+        self.eval_fields = ["phase", "step", "success_rate", "return", *fresh, "wall_time", "train_time"]
         self.eval_rows = state["eval_rows"]
-        self._write_evals()
+        write_csv(run_dir / "evals.csv", self.eval_fields, self.eval_rows)
         self.last_success = float("nan")
         self.clock = self.log_clock = self.started = time.time()  # of the last line, and of the last --log-every one
         self.line_counts, self.lines = (0, 0), 0  # (updates, env steps) since the --log-every line at the last line
         self.trained_before = state.get("train_time", 0.0)  # by the processes before this one (--resume)
         self.env_step_cost: float | None = None  # seconds per env step (evaluations included), measured
         self.update_cost: float | None = None  # seconds per gradient step, measured
-
-    def _write_evals(self) -> None:
-        fresh = ["fresh_success_rate", "fresh_return"] if self.eval_starts != "fixed" else []
-        write_csv(self.evals_path, ["phase", "step", "success_rate", "return", *fresh, "wall_time", "train_time"],
-                  self.eval_rows)
 
     def train_time(self) -> float:
         """Seconds this run has trained (evaluations included), summed over its processes: a stop is not counted."""
@@ -1507,7 +1486,7 @@ class Logger:
         played = {k: v for k, v in played.items() if not math.isnan(v)}
         self.eval_rows.append({"phase": phase, "step": step, **played, "wall_time": round(time.time(), 3),
                                "train_time": round(self.train_time(), 3)})
-        self._write_evals()
+        write_csv(self.run_dir / "evals.csv", self.eval_fields, self.eval_rows)
         prefix = "offline" if phase == "offline" else "eval"
         self.scalars({f"{prefix}/{k}": v for k, v in played.items()}, step)
         self.last_success = success if not math.isnan(success) else fresh_success
