@@ -49,6 +49,7 @@ import tyro
 
 ALGOS_DIR = Path(__file__).resolve().parent
 REPO = ALGOS_DIR.parent
+STOP_WAIT_S = 120.0  # a stopped sweep waits this long for its runs to save and exit (an episode, a checkpoint)
 sys.path.insert(0, str(ALGOS_DIR))
 
 # Which algorithm's offline phase each algorithm fine-tunes from (thesis §4: WSRL starts from Cal-QL,
@@ -419,13 +420,23 @@ def run_local(jobs: list[Job], a: SweepArgs, threads: int, folder: Path) -> int:
             if todo or running:
                 time.sleep(a.poll_s)
     except KeyboardInterrupt:
-        for job, handle in running.items():
+        for job in running:
             pid_file = job.run_dir.parent / f"{job.run_dir.name}.pid"
             try:
                 os.kill(int(pid_file.read_text()), signal.SIGTERM)  # the algorithm file; its checkpoints stay
             except (OSError, ValueError):
                 pass
-            handle.cancel()
+        # each run saves at its next safe point and exits, and its submitit controller with it; a controller still
+        # running after STOP_WAIT_S (or at a second Ctrl-C) is cancelled, which it reports with a traceback
+        try:
+            deadline = time.time() + STOP_WAIT_S
+            while time.time() < deadline and not all(handle.done() for handle in running.values()):
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+        for handle in running.values():
+            if not handle.done():
+                handle.cancel()
         print("[sweep] interrupted: the same command continues (finished runs are skipped, the others resume)",
               flush=True)
         return 130

@@ -210,7 +210,9 @@ def test_local_sweep_shares_the_offline_checkpoint_skips_finished_runs_and_resum
     run_dir = sweep.load_grid(grid)[0].run_dir
     proc, run_pid = sweep_until_a_checkpoint(grid, run_dir, stdout=subprocess.PIPE)
     proc.send_signal(signal.SIGTERM)
-    assert "interrupted: the same command continues" in proc.communicate(timeout=HANG_S)[0]
+    said = proc.communicate(timeout=HANG_S)[0]
+    # its lines and nothing else: no traceback of a cancelled submitit controller (the run stopped, and it with it)
+    assert "interrupted: the same command continues" in said and "Traceback" not in said, said[-3000:]
     assert_the_run_stops(run_pid, proc, "stopped")  # with the sweep, instead of going on unwatched
     assert (run_dir / "config.json").exists() and not (run_dir / "final.pt").exists()
     assert "interrupted: resumes" in launch(grid, "--dry-run").stdout
