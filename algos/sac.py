@@ -745,7 +745,7 @@ def parse_flags(argv: list[str], default: Args) -> Args:
 
 
 def absolute_paths(args: Args) -> Args:
-    """--dataset files and --load-offline absolute, so that a --resume from another folder finds them (not a Minari id)."""
+    """--dataset files and --load-offline made absolute (not a Minari id): a --resume from another folder finds them."""
     paths = {}
     dataset = getattr(args, "dataset", None)
     if dataset and (dataset.endswith((".hdf5", ".h5", ".npy")) or ".npy," in dataset):
