@@ -13,39 +13,24 @@ samples only the online buffer (--offline-ratio > 0 mixes offline data back in, 
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import csv
 import dataclasses
-import errno
-import fcntl
-import io
-import json
 import math
 import os
-import re
-import shutil
-import signal
 import sys
-import threading
-import time
-import typing
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, NoReturn, Optional
+from typing import Annotated, Literal, Optional
 
-# Before torch loads OpenMP, which reads its wait policy once: idle OpenMP threads spin (ACTIVE), so that a
-# run alone on its cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by
-# side must not spin on the same cores: give each --threads C/R (torch_device warns when the cores are busy;
-# sweep.py does it, and sets PASSIVE where its runs would share cores). A value the user set wins.
+# Before torch loads OpenMP (which reads it once): idle threads spin (ACTIVE), so that a run alone on its
+# cores has their full speed (sleeping ones cost it 1.3-3x; tests/README.md). Runs side by side must not
+# spin on shared cores: --threads C/R each (torch_device warns; sweep.py sets PASSIVE). A value you set wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
-import tyro  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import data  # noqa: E402
@@ -71,9 +56,8 @@ class Args:
     dataset: Optional[str] = None  # Minari id, D4RL .hdf5 or AWAC .npy paths (a,b); default the task's
     run_dir: Optional[str] = None  # where the run writes; default runs/{env}__{algo}__s{seed}__{time}
     resume: Optional[str] = None
-    """RUN_DIR of an interrupted run, continued from its last checkpoint with its config.json; only
-    --online-steps (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project
-    may differ from it"""
+    """RUN_DIR of an interrupted run, continued from its last checkpoint and config.json; only --online-steps
+    (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project may differ"""
     overwrite: bool = False  # with --run-dir: replace a run's files (a --run-dir holding files is refused)
     load_offline: Optional[str] = None  # an offline.pt to start from: skips the offline phase
     device: str = "auto"  # torch device; auto picks cuda when available
@@ -191,7 +175,6 @@ def preset(env: str) -> Args:
     return Args(env=env, **values)
 
 
-
 # ---- networks ----
 # Shared: the same, byte for byte, in every file that has it, but for what algos/README.md lists as its own.
 LOG_STD_MIN, LOG_STD_MAX = math.log(1e-5), math.log(10.0)  # WSRL's (wsrl/networks/actor_critic_nets.py)
@@ -284,10 +267,8 @@ class CriticEnsemble(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, members: torch.Tensor | None = None,
                 detach_params: bool = False) -> torch.Tensor:
-        """Q of the selected members (all by default) on the same N pairs: obs [N, o], action [N, a] -> [M, N]
-
-        detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta).
-        """
+        """Q of the selected members (all by default) on the same N pairs, obs [N, o], action [N, a]: [M, N];
+        detach_params: gradients reach the inputs only (the actor loss needs dQ/da, not dQ/dtheta)."""
         def use(param: torch.Tensor, stacked: bool = True) -> torch.Tensor:  # the members', maybe detached
             param = param[members] if stacked and members is not None else param
             return param.detach() if detach_params else param
@@ -330,8 +311,7 @@ class Agent:
         """Everything a checkpoint stores."""
         return {k: getattr(self, k) for k in (
             "actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer",
-            "temperature_optimizer",
-            "multiplier_optimizer")}
+            "temperature_optimizer", "multiplier_optimizer")}
 
 
 def make_agent(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> Agent:
@@ -390,12 +370,9 @@ def td_loss(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor, 
 
 def cql_gap(agent: Agent, batch: dict[str, torch.Tensor], q_data: torch.Tensor,
             args: Args) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Per-member CQL gap logsumexp_a Q(s, a) - Q(s, a_data) on 2 random members: [2] (Eq. 2.1), and what to
-    log of it.
-
-    The logsumexp runs over n uniform actions and n policy samples at s and at s' each, all drawn here; only
-    the 2 drawn members are evaluated on them. q_data [E, B].
-    """
+    """Per-member CQL gap logsumexp_a Q(s, a) - Q(s, a_data) on 2 random members, [2] (Eq. 2.1), and its logs:
+    the logsumexp over n uniform actions and n policy samples at s and at s' each, all drawn here, on the 2
+    drawn members only. q_data [E, B]."""
     obs, (batch_size, act_dim), n = batch["obs"], batch["actions"].shape, args.cql_n_actions
     uniform = torch.rand(batch_size, n, act_dim, device=obs.device) * 2 - 1
     with torch.no_grad():
@@ -427,9 +404,8 @@ def cql_penalty(agent: Agent, gap: torch.Tensor, cql_alpha: float, args: Args) -
 
 
 def multiplier_loss(agent: Agent, batch: dict[str, torch.Tensor], args: Args) -> torch.Tensor:
-    """The loss of the CQL multiplier lambda (--cql-lagrange), WSRL's cql_alpha_loss_fn: -lambda (gap -
-    target), the gap one of its own draws and without gradient; it raises lambda while the gap exceeds the
-    target."""
+    """WSRL's cql_alpha_loss_fn, the CQL multiplier lambda's loss (--cql-lagrange): -lambda (gap - target),
+    the gap from draws of its own, without gradient, so that lambda rises while the gap exceeds its target."""
     with torch.no_grad():
         gap = cql_gap(agent, batch, agent.critic(batch["obs"], batch["actions"]), args)[0]
     return -F.softplus(agent.cql_multiplier_param) * (gap.mean() - args.cql_target_gap)
@@ -437,11 +413,9 @@ def multiplier_loss(agent: Agent, batch: dict[str, torch.Tensor], args: Args) ->
 
 def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor,
                     actions: torch.Tensor, fixed_actions: torch.Tensor) -> torch.Tensor:
-    """E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .)) (thesis Eq. 3.5), gradients into Q only.
-
-    The softmax runs over each state's data action and the K fixed actions; Q and Q_off are the ensemble
-    means. obs [B, o], actions [B, A], fixed_actions [K, A].
-    """
+    """E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .)) (thesis Eq. 3.5), gradients into Q only: the softmax
+    over each state's data action and the K fixed actions, of the ensemble means of Q and Q_off. obs [B, o],
+    actions [B, A], fixed_actions [K, A]."""
     batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
     # candidates: [B, K+1, A]
     candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)
@@ -541,8 +515,7 @@ def update_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, 
 def critic_step(agent: Agent, batch: dict[str, torch.Tensor], cql_alpha: float, args: Args,
                 critic_shift: tuple | None = None,
                 idle: tuple[torch.optim.Optimizer, ...] = ()) -> dict[str, torch.Tensor]:
-    """An update of the critic alone and the target's soft update (idle: optimizers that step on zero
-    gradients)."""
+    """A critic-only update and the target's soft update (idle: optimizers that step on zero gradients)."""
     critic_loss, logs = critic_objective(agent, batch, cql_alpha, args, critic_shift)
     optimizer_step(critic_loss, [agent.critic_optimizer], idle)
     soft_update(agent, args.tau)
@@ -624,18 +597,19 @@ EVAL_SEED = 1_000_000  # eval episode k resets with EVAL_SEED + k: every evaluat
 FRESH_EVAL_SEED = 2_000_000  # --eval-starts fresh: the root of the fresh starts' own stream
 
 
+def policy_action(actor: Actor, obs: np.ndarray, device: torch.device,
+                  deterministic: bool = False) -> np.ndarray:
+    """The policy's action for one observation, sampled or (deterministic) its mean's tanh, on the host."""
+    return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic)[0].cpu().numpy()
+
+
 def evaluate(actor: Actor, env: data.TaskEnv | data.VectorEvalEnv, episodes: int, device: torch.device,
              seeds: list[int] | None = None) -> tuple[float, float]:
-    """Mean success (the task's metric) and mean raw return of deterministic episodes: one after the other in
-    this process (a TaskEnv) or --eval-envs at once in worker processes (a VectorEvalEnv), episode for episode
-    the same results (the actor is asked for one env's action at a time either way)."""
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        action = actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=True)[0]
-        return action.cpu().numpy()
-
+    """Mean success (the task's metric) and mean raw return of deterministic episodes, one after the other in
+    this process (a TaskEnv) or --eval-envs at once in worker processes (a VectorEvalEnv: the actor is still
+    asked for one env's action at a time, so episode for episode the results are the same)."""
     seeds = [EVAL_SEED + k for k in range(episodes)] if seeds is None else seeds
-    results = env.run_episodes(policy, seeds)  # [(success, return)]
+    results = env.run_episodes(lambda obs: policy_action(actor, obs, device, deterministic=True), seeds)
     return float(np.mean([r[0] for r in results])), float(np.mean([r[1] for r in results]))
 
 
@@ -653,35 +627,9 @@ def evaluations(args: Args, actor: Actor, env: data.TaskEnv | data.VectorEvalEnv
     return (*fixed, *evaluate(actor, env, episodes, device, stream.generate_state(episodes).tolist()))
 
 
-def policy_action(actor: Actor, obs: np.ndarray, device: torch.device) -> np.ndarray:
-    """The policy's deterministic action in one observation, for the env (on the host: one sync per step)."""
-    return actor.act(torch.as_tensor(obs, device=device).unsqueeze(0), deterministic=False)[0].cpu().numpy()
-
-
 def episode_seed(args: Args, episode: int) -> int:
     """Online episode k resets with a seed of its own, so a resumed run meets the same episodes."""
     return args.seed * 100_003 + episode
-
-
-def load_offline_data(args: Args) -> data.OfflineData:
-    """The task's offline dataset (or --dataset), a missing or malformed one refused in one line that says how
-    to fix it."""
-    try:
-        return data.load_dataset(args.env, args.dataset)
-    except data.DatasetError as e:
-        refuse(str(e))
-
-
-def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused
-    in one line."""
-    maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
-    try:
-        workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
-        return (data.make_env(args.env, layout, train=True, **maze),
-                data.make_eval_env(args.env, layout, workers, **maze))
-    except ValueError as e:
-        refuse(f"--maze-start / --maze-goal: {e}")
 
 
 # ---- main ----
@@ -704,17 +652,15 @@ def main(args: Args) -> Path:
 
     # the agent and its update (compiled with --compile)
     agent = make_agent(args, obs_dim, act_dim, device)
-    update = torch.compile(update_step, mode=args.compile_mode) if args.compile else update_step
+    update = compiled(update_step, args)
     # online at --utd > 1, WSRL's high-UTD update: a critic step per minibatch, then one actor step
-    online_update = update if args.utd == 1 else (
-        torch.compile(high_utd_update_step, mode=args.compile_mode) if args.compile else high_utd_update_step)
+    online_update = update if args.utd == 1 else compiled(high_utd_update_step, args)
     online_buffer = ReplayBuffer(args.online_steps, obs_dim, act_dim, device)
     # the run (its state, logger, checkpoints): a new one, or where --resume left off
-    expected = architecture(args, obs_dim, act_dim)  # what a checkpoint must share with this run
-    run = Run(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device, env, eval_env)
+    run = Run(args, run_dir, agent, online_buffer, offline_checkpoint, device, env, eval_env)
     if run.state is None:  # it had finished
         return run_dir
-    state, logger = run.state, run.logger
+    state = run.state
 
     # offline phase: CQL on the dataset
     if state["phase"] == "offline":
@@ -724,8 +670,7 @@ def main(args: Args) -> Path:
             state["step"] = step = state["step"] + 1
             run.log("offline", step, args.offline_steps - step)  # every --log-every steps, a line every 30 s
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
-                logger.eval("offline", step,
-                            *evaluations(args, agent.actor, eval_env, "offline", step, device))
+                run.evaluate("offline", step)
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
                 run.save(f"offline_{step}.pt")  # loadable with --load-offline (Fig. 5.6)
             run.safe_point("offline", step)  # checkpoint.pt every --checkpoint-every; a SIGTERM stops here
@@ -740,7 +685,7 @@ def main(args: Args) -> Path:
     while state["step"] < args.online_steps:
         step = state["step"]
         if step % args.eval_every == 0:
-            logger.eval("online", step, *evaluations(args, agent.actor, eval_env, "online", step, device))
+            run.evaluate("online", step)
         if diagnostics:
             diagnostics.snapshot(agent, step)
         action = policy_action(agent.actor, obs, device) if next_action is None else next_action
@@ -764,19 +709,35 @@ def main(args: Args) -> Path:
             state["episode"] += 1
             run.safe_point("online", step)  # checkpoint.pt past each --checkpoint-every; a SIGTERM stops here
             obs = env.reset(seed=episode_seed(args, state["episode"]))
-    logger.eval("online", state["step"],
-                *evaluations(args, agent.actor, eval_env, "online", state["step"], device))
+    run.evaluate("online", state["step"])
     run.finish()
     return run_dir
 
 
-
 # ---- run bookkeeping ----
 # Not the method: nothing below is read to follow it, and it is the same, byte for byte, in every file that has it,
-# except what algos/README.md lists as a file's own. What main calls to check the flags, start or resume the run, save
-# and stop safely (Run: its calls are main's run.updated, run.log, run.safe_point, run.save): refusals, --resume, the
-# run directory and its lock, signals, atomic writes, checkpoints, the finite guard, the diagnostics and the logger
-# (Python looks names up when main runs, so main may call them here).
+# except what algos/README.md lists as a file's own. What main calls to check the flags, load the task's data and envs
+# (a bad one refused in one line), compile the update, start or resume the run, evaluate, save and stop safely (Run:
+# its calls are main's run.updated, run.log, run.evaluate, run.safe_point, run.save): refusals, --resume, the run
+# directory and its lock, signals, atomic writes, checkpoints, the finite guard, the diagnostics and the logger
+# (Python looks names up when main runs, so main may call them here). First the imports only they use.
+import contextlib  # noqa: E402
+import csv  # noqa: E402
+import errno  # noqa: E402
+import fcntl  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
+import signal  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+import typing  # noqa: E402
+import zipfile  # noqa: E402
+from typing import NoReturn  # noqa: E402
+
+import tyro  # noqa: E402
+
 DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
     "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
@@ -933,6 +894,11 @@ def torch_device(args: Args) -> torch.device:
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         refuse(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s), numbered from 0")
     return device
+
+
+def compiled(update: typing.Callable, args: Args) -> typing.Callable:
+    """update under torch.compile with --compile (its mode --compile-mode), else update itself."""
+    return torch.compile(update, mode=args.compile_mode) if args.compile else update
 
 
 def busy_cores(seconds: float = 0.2) -> float:
@@ -1248,11 +1214,33 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     return state
 
 
+def load_offline_data(args: Args) -> data.OfflineData:
+    """The task's offline dataset (or --dataset), a missing or malformed one refused in one line that says how
+    to fix it."""
+    try:
+        return data.load_dataset(args.env, args.dataset)
+    except data.DatasetError as e:
+        refuse(str(e))
+
+
+def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
+    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused
+    in one line."""
+    maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
+    try:
+        workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
+        return (data.make_env(args.env, layout, train=True, **maze),
+                data.make_eval_env(args.env, layout, workers, **maze))
+    except ValueError as e:
+        refuse(f"--maze-start / --maze-goal: {e}")
+
+
 class Run:
     """What main's loop calls of the bookkeeping: Run(...) starts the run or resumes it (state None: it had
-    finished), updated(...) after each update, log(...) at every step, safe_point(...) where the run may stop,
-    save(name) for the agent's files, end_offline() and finish(). It holds the run's state (phase, step, episode,
-    evaluations) and the logger; opened: what to close at the end or a stop (the envs). Two guards:
+    finished), updated(...) after each update, log(...) at every step, evaluate(phase, step), safe_point(...)
+    where the run may stop, save(name) for the agent's files, end_offline() and finish(). It holds the run's state
+    (phase, step, episode, evaluations) and the logger; opened: what to close at the end or a stop (the envs).
+    Two guards:
     - a non-finite loss stops the run without a host sync per update: updated() ORs each loss's non-finiteness
       into flags on the device, check_finite() reads them (every --log-every steps and before anything is saved),
       naming the loss and the steps it happened between, so nothing trained after it reaches a checkpoint;
@@ -1262,14 +1250,17 @@ class Run:
       and --resume continues exactly where it stopped."""
 
     def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
-                 offline_checkpoint: dict | None, expected: dict, device: torch.device, *opened):
+                 offline_checkpoint: dict | None, device: torch.device, env: data.TaskEnv,
+                 eval_env: data.TaskEnv | data.VectorEvalEnv):
+        expected = architecture(args, env.observation_dim, env.action_dim)  # what a checkpoint must share
         self.args, self.run_dir, self.agent, self.online_buffer, self.expected = (args, run_dir, agent,
                                                                                   online_buffer, expected)
+        self.eval_env, self.device = eval_env, device
         self.state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
         if self.state is None:
             return
         self.logger = Logger(args, run_dir, self.state)
-        self.opened = (self.logger, *opened)
+        self.opened = (self.logger, env, eval_env)
         self.last_log, self.updates, self.losses = self.state["step"], 0, {}  # since the last --log-every line
         self.flags: torch.Tensor | None = None  # [losses] bool, on the device: non-finite since the last check
         self.loss_names, self.since = [], (self.state["phase"], self.state["step"])  # where flags were last read
@@ -1278,6 +1269,11 @@ class Run:
         if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
             for signum in (signal.SIGTERM, signal.SIGUSR1):
                 self.handlers[signum] = signal.signal(signum, lambda signum, frame: setattr(self, "received", signum))
+
+    def evaluate(self, phase: str, step: int) -> None:
+        """One evaluation of the actor under --eval-starts (evaluations()): evals.csv, TensorBoard and stdout."""
+        self.logger.eval(phase, step, *evaluations(self.args, self.agent.actor, self.eval_env, phase, step,
+                                                   self.device))
 
     def save(self, name: str) -> None:
         """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); any other name
