@@ -78,15 +78,18 @@ def test_every_file_has_the_sections_in_order():
 
 def test_the_reading_part_fits_two_columns_of_a_side_by_side_diff():
     """Above the run-bookkeeping banner (the method and the loop) no line is over 110 characters, so that `diff -y`
-    or an editor split of two files fits a laptop screen; main keeps its bookkeeping to the calls on Run."""
+    or an editor split of two files fits a laptop screen; main keeps its bookkeeping to the calls on Run, and the
+    reading part of cql.py and anchor.py stays inside issue 48's line budget."""
     for algo in ALGO_FILES:
         text = (ALGOS / f"{algo}.py").read_text()
         reading = text[:text.index("# ---- run bookkeeping ----")].splitlines()
         long = [(k + 1, len(line)) for k, line in enumerate(reading) if len(line) > 110]
         assert not long, (algo, long)
         main = text[text.index("def main("):text.index("# ---- run bookkeeping ----")]
-        for bookkeeping in ("guard.", "stop.", "restore_or_start(", "save_run_file(", "last_log"):
+        for bookkeeping in ("guard.", "stop.", "restore_or_start(", "save_run_file(", "last_log", "logger."):
             assert bookkeeping not in main, (algo, bookkeeping)
+        # issue 48's budget for what a student reads: cql.py's method and loop in 720 lines, anchor.py's in 790
+        assert len(reading) <= {"cql": 720, "anchor": 790}.get(algo, len(reading)), (algo, len(reading))
 
 
 def origin(algo, name, defined):
