@@ -115,6 +115,38 @@ def test_the_thesis_grid_expands_to_the_papers_comparison():
     assert sum(j.kind == "offline" for j in jobs) == 9 * 5 * 3 and sum(j.kind == "online" for j in jobs) == 7 * 9 * 5
 
 
+def flags_in_force(job) -> dict:
+    """A job's flags as {name: value}: the last value given wins (a variant's comes after its algorithm's)."""
+    values, name = {}, None
+    for f in job.flags:
+        if f.startswith("--"):
+            name = f[2:]
+            values[name] = ""
+        else:
+            values[name] = f"{values[name]} {f}".strip()
+    return values
+
+
+@pytest.mark.parametrize("grid, changed", [
+    ("iql", {"critic-hidden": ("128 128", "256 256"), "batch-size": ("256", "512"), "offline-steps": ("20000", "40000")}),
+    ("cql_actions", {"cql-n-actions": ("4", "10"), "offline-steps": ("20000", "40000")}),
+    ("cql_width", {"critic-hidden": ("128 128", "256 256")}),
+])
+def test_each_thesis_size_grid_moves_only_its_own_factors_from_the_10_critic_bed(grid, changed):
+    """Issue 47's grids: every job is the 10-critic bed's job of the same seed with only the named settings at the
+    thesis's values (offline-steps in the offline jobs), plus evaluations on both kinds of starts and checkpoints."""
+    bed_jobs = sweep.load_grid(GRIDS / "pen_binary_thesis_clock_10critics.toml")
+    bed = {(j.kind, j.algo, j.variant, j.seed): flags_in_force(j) for j in bed_jobs}
+    jobs = sweep.load_grid(GRIDS / f"pen_binary_thesis_sizes_{grid}.toml")
+    assert sorted((j.kind, j.seed) for j in jobs) == [(k, s) for k in ("offline", "online") for s in (0, 1, 2)]
+    for job in jobs:
+        ours, theirs = flags_in_force(job), bed[(job.kind, job.algo, job.variant, job.seed)]
+        differ = {k: (theirs.get(k), ours.get(k)) for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k)}
+        expected = {k: v for k, v in changed.items() if k != "offline-steps" or job.kind == "offline"}
+        assert differ == {**expected, "eval-starts": (None, "both"), "checkpoint-every": (None, "10000")}, job.name
+    assert not {j.run_dir for j in jobs} & {j.run_dir for j in bed_jobs}  # the bed's runs are not touched
+
+
 def sweep_until_a_checkpoint(grid, run_dir, stdout):
     """A sweep of one run, in a session of its own, once that run has written a checkpoint: (the sweep, the run's pid)."""
     proc = subprocess.Popen([sys.executable, str(ROOT / "algos" / "sweep.py"), str(grid), "--poll-s", "0.5"], cwd=ROOT,
