@@ -130,11 +130,12 @@ def flags_in_force(job) -> dict:
 @pytest.mark.parametrize("grid, changed", [
     ("iql", {"critic-hidden": ("128 128", "256 256"), "batch-size": ("256", "512"), "offline-steps": ("20000", "40000")}),
     ("cql_actions", {"cql-n-actions": ("4", "10"), "offline-steps": ("20000", "40000")}),
-    ("cql_width", {"critic-hidden": ("128 128", "256 256")}),
+    ("cql_width", {"critic-hidden": ("128 128", "256 256"), "compile": ("", None)}),  # eager online: faster at 2x256
 ])
 def test_each_thesis_size_grid_moves_only_its_own_factors_from_the_10_critic_bed(grid, changed):
     """Issue 47's grids: every job is the 10-critic bed's job of the same seed with only the named settings at the
-    thesis's values (offline-steps in the offline jobs), plus evaluations on both kinds of starts and checkpoints."""
+    thesis's values (offline-steps in the offline jobs, compile in the online runs), plus evaluations on both kinds
+    of starts and checkpoints."""
     bed_jobs = sweep.load_grid(GRIDS / "pen_binary_thesis_clock_10critics.toml")
     bed = {(j.kind, j.algo, j.variant, j.seed): flags_in_force(j) for j in bed_jobs}
     jobs = sweep.load_grid(GRIDS / f"pen_binary_thesis_sizes_{grid}.toml")
@@ -142,7 +143,8 @@ def test_each_thesis_size_grid_moves_only_its_own_factors_from_the_10_critic_bed
     for job in jobs:
         ours, theirs = flags_in_force(job), bed[(job.kind, job.algo, job.variant, job.seed)]
         differ = {k: (theirs.get(k), ours.get(k)) for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k)}
-        expected = {k: v for k, v in changed.items() if k != "offline-steps" or job.kind == "offline"}
+        only = {"offline-steps": "offline", "compile": "online"}  # flags only that kind of job is given
+        expected = {k: v for k, v in changed.items() if only.get(k, job.kind) == job.kind}
         assert differ == {**expected, "eval-starts": (None, "both"), "checkpoint-every": (None, "10000")}, job.name
     assert not {j.run_dir for j in jobs} & {j.run_dir for j in bed_jobs}  # the bed's runs are not touched
 
