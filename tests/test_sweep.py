@@ -133,9 +133,9 @@ def flags_in_force(job) -> dict:
     ("cql_width", {"critic-hidden": ("128 128", "256 256"), "compile": ("", None)}),  # eager online: faster at 2x256
 ])
 def test_each_thesis_size_grid_moves_only_its_own_factors_from_the_10_critic_bed(grid, changed):
-    """Issue 47's grids: every job is the 10-critic bed's job of the same seed with only the named settings at the
-    thesis's values (offline-steps in the offline jobs, compile in the online runs), plus evaluations on both kinds
-    of starts and checkpoints."""
+    """Issue 47's grids: every job is the 10-critic bed's job of the same seed with only the named settings changed
+    (to the thesis's values; offline-steps in the offline jobs; CQL (b)'s online runs eager), plus evaluations on
+    both kinds of starts and checkpoints."""
     bed_jobs = sweep.load_grid(GRIDS / "pen_binary_thesis_clock_10critics.toml")
     bed = {(j.kind, j.algo, j.variant, j.seed): flags_in_force(j) for j in bed_jobs}
     jobs = sweep.load_grid(GRIDS / f"pen_binary_thesis_sizes_{grid}.toml")
