@@ -58,6 +58,18 @@ def launch(grid, *flags, **kw):
                           capture_output=True, text=True, cwd=ROOT, **kw)
 
 
+def flags_in_force(job) -> dict:
+    """A job's flags as {name: value}: the last value given wins (a variant's comes after its algorithm's)."""
+    values, name = {}, None
+    for f in job.flags:
+        if f.startswith("--"):
+            name = f[2:]
+            values[name] = ""
+        else:
+            values[name] = f"{values[name]} {f}".strip()
+    return values
+
+
 def test_the_pen_grid_pretrains_once_per_pretraining_algorithm_and_seed(tmp_path):
     jobs = sweep.load_grid(GRIDS / "pen_binary_cpu.toml", root=str(tmp_path))  # no run there has started
     offline = [j for j in jobs if j.kind == "offline"]
@@ -95,9 +107,8 @@ def test_the_thesis_clock_grid_shares_every_offline_job_and_separates_warm_up_fr
     offline, online = [j for j in jobs if j.kind == "offline"], [j for j in jobs if j.kind == "online"]
     assert {j.run_dir for j in offline} == pen and len(online) == 10 * 3  # 10 columns, 3 seeds
 
-    def flag(job, name):  # the value in force: the last one given (a variant's comes after its algorithm's)
-        given = [k for k, f in enumerate(job.flags) if f == f"--{name}"]
-        return job.flags[given[-1] + 1] if given else None
+    def flag(job, name):
+        return flags_in_force(job).get(name)
 
     s0 = {(j.algo, j.variant): j for j in online if j.seed == 0}
     assert all(flag(j, "online-steps") == "100000" and flag(j, "eval-every") == "2500" for j in online)
@@ -113,18 +124,6 @@ def test_the_thesis_clock_grid_shares_every_offline_job_and_separates_warm_up_fr
 def test_the_thesis_grid_expands_to_the_papers_comparison():
     jobs = sweep.load_grid(GRIDS / "thesis.toml")
     assert sum(j.kind == "offline" for j in jobs) == 9 * 5 * 3 and sum(j.kind == "online" for j in jobs) == 7 * 9 * 5
-
-
-def flags_in_force(job) -> dict:
-    """A job's flags as {name: value}: the last value given wins (a variant's comes after its algorithm's)."""
-    values, name = {}, None
-    for f in job.flags:
-        if f.startswith("--"):
-            name = f[2:]
-            values[name] = ""
-        else:
-            values[name] = f"{values[name]} {f}".strip()
-    return values
 
 
 @pytest.mark.parametrize("grid, changed", [
