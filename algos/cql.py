@@ -898,7 +898,15 @@ def torch_device(args: Args) -> torch.device:
 
 def compiled(update: typing.Callable, args: Args) -> typing.Callable:
     """update under torch.compile with --compile (its mode --compile-mode), else update itself."""
-    return torch.compile(update, mode=args.compile_mode) if args.compile else update
+    if not args.compile:
+        return update
+    # Let the backward recompute cheap pointwise results (a ReLU's output and mask) from what it keeps: by default
+    # the forward saves a ReLU's mask as bools, a slow path in Inductor's CPU code, and the compiled update ran at
+    # eager's speed; so it runs 1.3-1.8x eager on a CPU (tests/README.md, "Compile, measured again")
+    import torch._functorch.config as partitioner  # AOTAutograd's settings (loaded with torch.compile)
+    partitioner.ban_recompute_materialized_backward = False
+    partitioner.ban_recompute_used_far_apart = False
+    return torch.compile(update, mode=args.compile_mode)
 
 
 def busy_cores(seconds: float = 0.2) -> float:

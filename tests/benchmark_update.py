@@ -9,6 +9,7 @@
   python tests/benchmark_update.py --eval kitchen-mixed --episodes 6 --eval-envs 2   # evaluation, 1 vs N workers
   python tests/benchmark_update.py --acting kitchen-mixed --device cuda   # online step with --act-before-update or not
   python tests/benchmark_update.py --layernorm --only corl,kitchen   # the update with LayerNorm / without, in turn
+  python tests/benchmark_update.py --only corl --compile --profile 12   # where an update's time goes, per op or kernel
 
 Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
 matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process (counted
@@ -86,7 +87,7 @@ def online_update(module, args, obs_dim: int, act_dim: int, device, mode: str):
         column.uniform_(-1, 1)
     buffer.columns["terminals"].zero_()
     buffer.size = 100_000
-    update = torch.compile(module.update_step, mode=mode) if mode != "eager" else module.update_step
+    update = module.compiled(module.update_step, args)  # as the file compiles it (or not, in eager mode)
     extras = online_extras(module, agent, device)
 
     def learn():
@@ -181,17 +182,23 @@ def corl_learner(path: str, obs_dim: int, act_dim: int, batch_size: int, device)
     return learn
 
 
-def against_corl(module, path: str, args, obs_dim: int, act_dim: int, device, seconds: float,
-                 modes: list[str]) -> None:
-    """CORL's own CQL update and this file's (each of modes) at CORL's config, timed turn about in this one
-    process (the same OpenMP policy and threads), the best of ROUNDS windows each."""
-    learners = {"CORL's own update (eager)": corl_learner(path, obs_dim, act_dim, args.batch_size, device)}
+def turn_about(module, args, obs_dim: int, act_dim: int, device, seconds: float, modes: list[str], label: str,
+               corl_path: str | None = None) -> None:
+    """This file's update in each of modes (and, given corl_path, CORL's own CQL update at CORL's config), timed
+    turn about in this one process (the same OpenMP policy and threads; the machine's speed drifts over
+    seconds), the best of ROUNDS windows each; rates against the first learner, and the achieved matmul
+    GFLOP/s as a fraction of the same matmuls run as plain batched matmuls in each round."""
+    learners = {}
+    if corl_path:
+        learners["CORL's own update (eager)"] = corl_learner(corl_path, obs_dim, act_dim, args.batch_size, device)
     for mode in modes:
         learners[f"{module.ALGO}.py {mode}"] = online_update(module, args, obs_dim, act_dim, device, mode)[1]
     for learn in learners.values():  # warm-up (and compilation)
         for _ in range(3):
             learn()
-    best = {name: float("inf") for name in learners}
+    shapes = matmul_shapes(args, obs_dim, act_dim, args.alpha_on)
+    flops = sum(2 * m * r * i * o for m, r, i, o in shapes)
+    best, plain = dict.fromkeys(learners, float("inf")), float("inf")
     for _ in range(ROUNDS):
         for name, learn in learners.items():
             sync(device)
@@ -201,9 +208,12 @@ def against_corl(module, path: str, args, obs_dim: int, act_dim: int, device, se
                 count += 1
             sync(device)
             best[name] = min(best[name], (time.perf_counter() - t0) / count)
-    corl_s = best["CORL's own update (eager)"]
+        plain = min(plain, plain_matmul_seconds(shapes, device, reps=2))
+    first_name, first = next(iter(best.items()))
     for name, per_update in best.items():
-        print(f"corl config, {name:36s} {1 / per_update:8.1f} updates/s  {corl_s / per_update:5.2f}x CORL's eager",
+        work = "" if name.startswith("CORL") else (f"  {flops / per_update / 1e9:6.1f} GFLOP/s, {plain / per_update:.2f} "
+                                                  f"of plain bmm ({flops / plain / 1e9:.1f})")
+        print(f"{label}, {name:28s} {1 / per_update:8.1f} updates/s  {first / per_update:5.2f}x {first_name}{work}",
               flush=True)
 
 
@@ -306,6 +316,31 @@ def layernorm_ratio(module, args, obs_dim: int, act_dim: int, device, seconds: f
           f"ratio {best['with'] / best['without']:.2f}", flush=True)
 
 
+def profile_update(module, args, obs_dim: int, act_dim: int, device, mode: str, label: str, top: int,
+                   updates: int = 5) -> None:
+    """The top ops of one update by self time (torch.profiler over updates updates after a warm-up), compiled
+    ones as Inductor's fused C++ kernels (cpp.enable_kernel_profile): where eager and compiled spend it."""
+    torch._inductor.config.cpp.enable_kernel_profile = mode != "eager"
+    _, learn = online_update(module, args, obs_dim, act_dim, device, mode)
+    for _ in range(3):  # warm-up (and compilation)
+        learn()
+    sync(device)
+    activities = [torch.profiler.ProfilerActivity.CPU]
+    if device.type == "cuda":
+        activities.append(torch.profiler.ProfilerActivity.CUDA)
+    with torch.profiler.profile(activities=activities) as profiler:
+        for _ in range(updates):
+            learn()
+        sync(device)
+    key = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    events = sorted(profiler.key_averages(), key=lambda e: -getattr(e, key))
+    total = sum(getattr(e, key) for e in events)
+    print(f"{label:56s} {total / updates / 1e3:8.1f} ms per update ({key.removesuffix('_total')}), top {top}:")
+    for e in events[:top]:
+        print(f"  {getattr(e, key) / updates / 1e3:8.2f} ms {getattr(e, key) / total:6.1%}  x{e.count // updates:<4d}"
+              f" {e.key[:110]}", flush=True)
+
+
 PROJECT_TASKS = {"pointmaze": "pointmaze-medium", "antmaze": "antmaze-large-diverse", "kitchen": "kitchen-mixed",
                  "adroit": "pen-binary"}
 
@@ -369,6 +404,8 @@ def main() -> None:
                    help="with --only corl: CORL's algorithms/offline/cql.py, timed turn about with this file's update")
     p.add_argument("--layernorm", action="store_true",
                    help="time each config with LayerNorm and without, in turn, and print the ratio")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="print each config's N costliest ops (compiled: Inductor's kernels) per update instead")
     a = p.parse_args()
     modes = ["eager", "default"] if a.compile else a.modes.split(",")
     unknown = set(modes) - {"eager", "default", "reduce-overhead", "max-autotune"}
@@ -414,16 +451,19 @@ def main() -> None:
         p.error(f"unknown config(s) {sorted(set(only) - set(configs))}: choose from {', '.join(configs)}")
     for name in only:
         args, obs_dim, act_dim = configs[name]
-        if name == "corl" and a.corl:
-            against_corl(module, a.corl, args, obs_dim, act_dim, device, a.seconds, modes)
+        label = f"{name} ({args.num_critics}x{list(args.critic_hidden)}, batch {args.batch_size})"
+        if not (a.profile or a.layernorm) and (len(modes) > 1 or (name == "corl" and a.corl)):
+            turn_about(module, args, obs_dim, act_dim, device, a.seconds, modes, label,
+                       a.corl if name == "corl" else None)
             continue
         for mode in modes:
-            label = (f"{name} ({args.num_critics}x{list(args.critic_hidden)}, batch {args.batch_size})"
-                     f"{'' if mode == 'eager' else ' ' + mode}")
-            if a.layernorm:
-                layernorm_ratio(module, args, obs_dim, act_dim, device, a.seconds, mode, label)
+            mode_label = label if mode == "eager" else f"{label} {mode}"
+            if a.profile:
+                profile_update(module, args, obs_dim, act_dim, device, mode, mode_label, a.profile)
+            elif a.layernorm:
+                layernorm_ratio(module, args, obs_dim, act_dim, device, a.seconds, mode, mode_label)
             else:
-                benchmark(module, args, obs_dim, act_dim, device, a.seconds, mode, label)
+                benchmark(module, args, obs_dim, act_dim, device, a.seconds, mode, mode_label)
 
 
 if __name__ == "__main__":

@@ -193,7 +193,7 @@ def test_compiled_update_gives_the_eager_losses(num_critics, hidden):
     for mode in ("eager", "compiled"):
         torch.manual_seed(0)
         agent = cql.make_agent(args, 3, 2, torch.device("cpu"))
-        update = torch.compile(cql.update_step) if mode == "compiled" else cql.update_step
+        update = cql.compiled(cql.update_step, dataclasses.replace(args, compile=mode == "compiled"))  # as --compile
         with torch._inductor.config.patch(fallback_random=True):  # eager's random numbers when compiled
             losses[mode] = update(agent, toy_batch(), 1.0, args)
         params[mode] = [p.detach().clone() for m in (agent.actor, agent.critic, agent.target_critic) for p in m.parameters()]
