@@ -13,7 +13,8 @@
 
 Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
 matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process (counted
-per (state, action) pair). The update and acting timings
+per (state, action) pair); several modes (or --corl) are timed turn about in one process, the best of 3
+windows each, since the machine's speed drifts between runs. The update and acting timings
 take the CQL family's update_step(agent, batch, alpha, args): cql, anchor, calql, porl.
 """
 
@@ -320,6 +321,8 @@ def profile_update(module, args, obs_dim: int, act_dim: int, device, mode: str, 
                    updates: int = 5) -> None:
     """The top ops of one update by self time (torch.profiler over updates updates after a warm-up), compiled
     ones as Inductor's fused C++ kernels (cpp.enable_kernel_profile): where eager and compiled spend it."""
+    import torch._inductor.config
+
     torch._inductor.config.cpp.enable_kernel_profile = mode != "eager"
     _, learn = online_update(module, args, obs_dim, act_dim, device, mode)
     for _ in range(3):  # warm-up (and compilation)
