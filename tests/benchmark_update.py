@@ -14,7 +14,8 @@
 Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of the rate of the same
 matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process (counted
 per (state, action) pair); several modes (or --corl) are timed turn about in one process, the best of 3
-windows each, since the machine's speed drifts between runs. The update and acting timings
+windows each, since the machine's speed drifts between runs; with --corl it also counts both updates' matmul
+work (FlopCounterMode) and the rate this file's update would need to run at 1.3x CORL's. The update and acting timings
 take the CQL family's update_step(agent, batch, alpha, args): cql, anchor, calql, porl.
 """
 
@@ -216,6 +217,22 @@ def turn_about(module, args, obs_dim: int, act_dim: int, device, seconds: float,
                                                   f"of plain bmm ({flops / plain / 1e9:.1f})")
         print(f"{label}, {name:28s} {1 / per_update:8.1f} updates/s  {first / per_update:5.2f}x {first_name}{work}",
               flush=True)
+    if corl_path:
+        corl_flops = counted_flops(learners[first_name])
+        ours_flops = counted_flops(online_update(module, args, obs_dim, act_dim, device, "eager")[1])
+        print(f"{label}: counted work per update (torch's FlopCounterMode, eager): CORL's {corl_flops / 1e9:.2f} GFLOP "
+              f"at {corl_flops / first / 1e9:.1f} GFLOP/s, {module.ALGO}.py's {ours_flops / 1e9:.2f} GFLOP; {module.ALGO}.py "
+              f"at 1.3x CORL's rate would sustain {1.3 * ours_flops / first / 1e9:.1f} GFLOP/s over its whole update, "
+              f"against {flops / plain / 1e9:.1f} for its matmuls run plainly", flush=True)
+
+
+def counted_flops(learn) -> int:
+    """The floating-point operations of one call of learn, as torch's FlopCounterMode counts them (matmuls)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    learn()
+    with FlopCounterMode(display=False) as counter:
+        learn()
+    return counter.get_total_flops()
 
 
 def env_step_seconds(task_name: str, steps: int = 300) -> float:
