@@ -902,7 +902,7 @@ def compiled(update: typing.Callable, args: Args) -> typing.Callable:
         return update
     # Let the backward recompute cheap pointwise results (a ReLU's output and mask) from what it keeps: by default
     # the forward saves a ReLU's mask as bools, a slow path in Inductor's CPU code, and the compiled update ran at
-    # eager's speed; so it runs 1.3-1.8x eager on a CPU (tests/README.md, "Compile, measured again")
+    # eager's speed; so it runs 1.2-1.8x eager on a CPU (tests/README.md, "Compile, measured again")
     import torch._functorch.config as partitioner  # AOTAutograd's settings (loaded with torch.compile)
     partitioner.ban_recompute_materialized_backward = False
     partitioner.ban_recompute_used_far_apart = False
