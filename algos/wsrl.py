@@ -754,6 +754,7 @@ def main(args: Args) -> Path:
 # (Python looks names up when main runs, so main may call them here). First the imports only they use.
 import contextlib  # noqa: E402
 import csv  # noqa: E402
+import ctypes  # noqa: E402
 import errno  # noqa: E402
 import fcntl  # noqa: E402
 import io  # noqa: E402
@@ -906,7 +907,9 @@ def absolute_paths(args: Args) -> Args:
 
 
 def torch_device(args: Args) -> torch.device:
-    """--device (auto: cuda when there is one), with torch's CPU threads set from --threads."""
+    """--device (auto: cuda when there is one), with torch's CPU threads set from --threads and glibc's malloc
+    keeping what an update frees."""
+    keep_freed_memory()
     # torch may count more threads than the cores this process can use
     torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
     threads, cores = torch.get_num_threads(), os.cpu_count() or 1
@@ -927,6 +930,21 @@ def torch_device(args: Args) -> torch.device:
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         refuse(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s), numbered from 0")
     return device
+
+
+def keep_freed_memory() -> None:
+    """Let glibc's malloc keep the memory the update frees for the next update. By default it hands large blocks back
+    to the OS, and each update faults their pages in again: thousands of page faults per update, 3-20 % of an eager
+    update's time on a CPU (tests/README.md, "Page faults"). The numbers stay the same: torch aligns every tensor
+    alike."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to set
+        return
+    # M_MMAP_THRESHOLD (-3) 1 GiB: no tensor gets its own mmap; M_TRIM_THRESHOLD (-1) 1 GiB: freed memory stays in
+    # the heap; M_TOP_PAD (-2) 64 MiB: the heap grows in large steps
+    for option, value in ((-3, 1 << 30), (-1, 1 << 30), (-2, 64 << 20)):
+        mallopt(option, value)
 
 
 def compiled(update: typing.Callable, args: Args) -> typing.Callable:

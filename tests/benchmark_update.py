@@ -426,12 +426,17 @@ def main() -> None:
                    help="time each config with LayerNorm and without, in turn, and print the ratio")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="print each config's N costliest ops (compiled: Inductor's kernels) per update instead")
+    p.add_argument("--default-malloc", action="store_true",
+                   help="leave glibc's malloc as it starts (the files' runs call keep_freed_memory; so does this "
+                        "script without the flag): its setting is the whole process's, so compare two processes")
     a = p.parse_args()
     modes = ["eager", "default"] if a.compile else a.modes.split(",")
     unknown = set(modes) - {"eager", "default", "reduce-overhead", "max-autotune"}
     if unknown:
         p.error(f"unknown mode(s) {sorted(unknown)}: use eager, default, reduce-overhead or max-autotune")
     module = importlib.import_module(a.algo)
+    if not a.default_malloc:
+        module.keep_freed_memory()  # as a run of the file sets it
     device = torch.device(a.device)
     if a.eval:
         time_evaluation(module, a.eval, a.episodes, max(2, a.eval_envs))
@@ -447,7 +452,8 @@ def main() -> None:
         project(module, device, a.seconds, modes, a.eval_envs, domains)
         return
     print(f"{a.algo}.py update step on {device} ({torch.get_num_threads()} threads, OMP_WAIT_POLICY "
-          f"{os.environ['OMP_WAIT_POLICY']}, torch {torch.__version__})")
+          f"{os.environ['OMP_WAIT_POLICY']}, torch {torch.__version__}, malloc "
+          f"{'as glibc starts it' if a.default_malloc else 'keeping freed memory'})")
     configs = {
         # the kitchen paper config: 10 critics 3x512, actor 3x512, batch 512, 10 + 10 + 10 CQL actions
         "kitchen": (module.preset("kitchen-mixed"), 59, 9),

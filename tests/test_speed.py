@@ -185,3 +185,40 @@ def test_the_prepared_gpu_check_runs_every_part_at_toy_sizes(tmp_path):
     bad = subprocess.run(["bash", str(ROOT / "tests" / "gpu_check.sh"), str(tmp_path / "bad"), "--smoke", "nope"],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=HANG_S)
     assert bad.returncode == 2 and "unknown part 'nope'" in bad.stdout
+
+
+
+FAULTS_PER_UPDATE = """
+import dataclasses, resource
+import torch
+import benchmark_update, cql
+args = dataclasses.replace(cql.preset("pen-binary"), num_critics=10, critic_hidden=(128, 128), actor_hidden=(256, 256),
+                           batch_size=256, cql_n_actions=4, threads=1, device="cpu")  # the 10-critic pen bed
+cql.torch_device(args)  # as a run sets up: its threads, and glibc's malloc through keep_freed_memory
+learn = benchmark_update.online_update(cql, args, 45, 24, torch.device("cpu"), "eager")[1]
+faults = []
+for _ in range(15):  # the first updates grow the heap to what an update needs
+    start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    learn()
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start)
+print(sorted(faults[5:])[5])  # the median of the last 10
+"""
+
+
+@pytest.mark.skipif(not hasattr(__import__("ctypes").CDLL(None), "mallopt"), reason="glibc's mallopt: not this libc")
+def test_an_update_faults_no_pages_in_once_glibc_keeps_what_it_frees():
+    """keep_freed_memory, which every file's torch_device calls. glibc's default hands the blocks an update frees
+    back to the OS, and the next update faults them in again page by page: 1,500-4,600 faults per update here
+    (the median of 10 updates, in each of 5 processes). With it, an eager update faults in none."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    env = {name: value for name, value in os.environ.items() if not name.startswith("MALLOC_")}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "algos"), str(ROOT / "tests")])
+    done = subprocess.run([sys.executable, "-c", FAULTS_PER_UPDATE], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=HANG_S)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert int(done.stdout.split()[-1]) < 20, done.stdout
