@@ -941,10 +941,12 @@ def keep_freed_memory() -> None:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to set
         return
-    # M_MMAP_THRESHOLD (-3) 1 GiB: no tensor gets its own mmap; M_TRIM_THRESHOLD (-1) 1 GiB: freed memory stays in
-    # the heap; M_TOP_PAD (-2) 64 MiB: the heap grows in large steps
-    for option, value in ((-3, 1 << 30), (-1, 1 << 30), (-2, 64 << 20)):
-        mallopt(option, value)
+    # M_MMAP_THRESHOLD (-3): no block under 1 GiB gets its own mmap (older glibc caps it at 32 MiB); M_TRIM_THRESHOLD
+    # (-1) 1 GiB: freed memory stays in the heap; M_TOP_PAD (-2) 64 MiB: the heap grows in large steps
+    if not mallopt(-3, 1 << 30):
+        mallopt(-3, 32 << 20)
+    mallopt(-1, 1 << 30)
+    mallopt(-2, 64 << 20)
 
 
 def compiled(update: typing.Callable, args: Args) -> typing.Callable:

@@ -15,8 +15,8 @@ Prints updates/s and the matmul GFLOP/s the update achieves, as a fraction of th
 matmuls (forward and backward shapes) run back to back as plain batched matmuls in this process (counted
 per (state, action) pair); several modes (or --corl) are timed turn about in one process, the best of 3
 windows each, since the machine's speed drifts between runs; with --corl it also counts both updates' matmul
-work (FlopCounterMode) and the rate this file's update would need to run at 1.3x CORL's. The update and acting timings
-take the CQL family's update_step(agent, batch, alpha, args): cql, anchor, calql, porl.
+work (FlopCounterMode) and the rate this file's update would need to run at 1.3x CORL's. The update and
+acting timings take the CQL family's update_step(agent, batch, alpha, args): cql, anchor, calql, porl.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
-"""Throughput features: parallel evaluation, the sync-free finiteness check, torch.compile and the acting order."""
+"""Throughput features: parallel evaluation, the sync-free finiteness check, torch.compile, the acting order and glibc's
+malloc kept from handing freed memory back."""
 
 import copy
+import ctypes
 import dataclasses
 import importlib
 
@@ -187,7 +189,6 @@ def test_the_prepared_gpu_check_runs_every_part_at_toy_sizes(tmp_path):
     assert bad.returncode == 2 and "unknown part 'nope'" in bad.stdout
 
 
-
 FAULTS_PER_UPDATE = """
 import dataclasses, resource
 import torch
@@ -205,7 +206,7 @@ print(sorted(faults[5:])[5])  # the median of the last 10
 """
 
 
-@pytest.mark.skipif(not hasattr(__import__("ctypes").CDLL(None), "mallopt"), reason="glibc's mallopt: not this libc")
+@pytest.mark.skipif(not hasattr(ctypes.CDLL(None), "mallopt"), reason="glibc's mallopt: not this libc")
 def test_an_update_faults_no_pages_in_once_glibc_keeps_what_it_frees():
     """keep_freed_memory, which every file's torch_device calls. glibc's default hands the blocks an update frees
     back to the OS, and the next update faults them in again page by page: 1,500-4,600 faults per update here
