@@ -126,24 +126,36 @@ def test_the_thesis_grid_expands_to_the_papers_comparison():
     assert sum(j.kind == "offline" for j in jobs) == 9 * 5 * 3 and sum(j.kind == "online" for j in jobs) == 7 * 9 * 5
 
 
-@pytest.mark.parametrize("grid, changed", [
-    ("iql", {"critic-hidden": ("128 128", "256 256"), "batch-size": ("256", "512"), "offline-steps": ("20000", "40000")}),
-    ("cql_actions", {"cql-n-actions": ("4", "10"), "offline-steps": ("20000", "40000")}),
-    ("cql_width", {"critic-hidden": ("128 128", "256 256"), "compile": ("", None)}),  # eager online: faster at 2x256
+# ANCHOR's control in the CQL (a) grid: the bed's ANCHOR with the grid's CQL actions (unused online at alpha_on 0)
+# and without the diagnostics, which only read
+ANCHOR_CONTROL = {"cql-n-actions": ("4", "10"), "diagnostics": ("", None), "snapshot-every": ("2500", None),
+                  "snapshot-until": ("100000", None)}
+
+
+@pytest.mark.parametrize("grid, changed, controls", [
+    ("iql", {"critic-hidden": ("128 128", "256 256"), "batch-size": ("256", "512"), "offline-steps": ("20000", "40000")},
+     {}),
+    ("cql_actions", {"cql-n-actions": ("4", "10"), "offline-steps": ("20000", "40000")}, {"anchor": ANCHOR_CONTROL}),
+    ("cql_width", {"critic-hidden": ("128 128", "256 256"), "compile": ("", None)}, {}),  # eager online: faster at 2x256
 ])
-def test_each_thesis_size_grid_moves_only_its_own_factors_from_the_10_critic_bed(grid, changed):
+def test_each_thesis_size_grid_moves_only_its_own_factors_from_the_10_critic_bed(grid, changed, controls):
     """Issue 47's grids: every job is the 10-critic bed's job of the same seed with only the named settings changed
     (to the thesis's values; offline-steps in the offline jobs; CQL (b)'s online runs eager), plus evaluations on
-    both kinds of starts and checkpoints."""
+    both kinds of starts and checkpoints; a control fine-tunes from the grid's own pretrainings."""
     bed_jobs = sweep.load_grid(GRIDS / "pen_binary_thesis_clock_10critics.toml")
     bed = {(j.kind, j.algo, j.variant, j.seed): flags_in_force(j) for j in bed_jobs}
     jobs = sweep.load_grid(GRIDS / f"pen_binary_thesis_sizes_{grid}.toml")
-    assert sorted((j.kind, j.seed) for j in jobs) == [(k, s) for k in ("offline", "online") for s in (0, 1, 2)]
+    own = grid[:3]  # the grid's own algorithm: iql or cql
+    kinds = [(k, a, s) for k, a in [("offline", None), ("online", own), *(("online", c) for c in controls)]
+             for s in (0, 1, 2)]
+    assert sorted((j.kind, None if j.kind == "offline" else j.algo, j.seed) for j in jobs) == sorted(kinds)
     for job in jobs:
         ours, theirs = flags_in_force(job), bed[(job.kind, job.algo, job.variant, job.seed)]
         differ = {k: (theirs.get(k), ours.get(k)) for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k)}
         only = {"offline-steps": "offline", "compile": "online"}  # flags only that kind of job is given
-        expected = {k: v for k, v in changed.items() if only.get(k, job.kind) == job.kind}
+        expected = {k: v for k, v in controls.get(job.algo, changed).items() if only.get(k, job.kind) == job.kind}
+        if job.kind == "online":  # every online run starts from the grid's own pretraining of its seed
+            assert job.after in jobs and job.after.seed == job.seed, job.name
         assert differ == {**expected, "eval-starts": (None, "both"), "checkpoint-every": (None, "10000")}, job.name
     assert not {j.run_dir for j in jobs} & {j.run_dir for j in bed_jobs}  # the bed's runs are not touched
 
