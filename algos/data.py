@@ -704,6 +704,11 @@ def _load_awac(task: Task, paths: list[str]) -> OfflineData:
             obs, next_obs = states("observations"), states("next_observations")
             actions = numbers(where, "actions", traj["actions"])
             rewards = numbers(where, "rewards", traj["rewards"]).reshape(-1)
+            if len(rewards) == len(actions) + 1:
+                # AWAC's demonstration files (pen2_sparse.npy, ...) hold one reward more than steps; WSRL keeps the
+                # first one per step and drops the last (wsrl/envs/adroit_binary_dataset.py, lines 101-105, from
+                # Cal-QL's JaxCQL/replay_buffer.py): rewards[t] stays with actions[t] and next_observations[t].
+                rewards = rewards[:len(actions)]
             lengths = {"observations": len(obs), "next_observations": len(next_obs), "actions": len(actions),
                        "rewards": len(rewards)}
             if len(set(lengths.values())) > 1 or obs.shape[1:] != next_obs.shape[1:]:

@@ -7,7 +7,7 @@ import pytest
 
 import data
 import make_dataset
-from conftest import DAPG_DIR, needs_dapg
+from conftest import DAPG_DIR, SHARED, needs_dapg
 
 SUCCESS_STEP = 3  # episode 0 of every recorded dataset succeeds at this step
 STEPS = 6
@@ -302,6 +302,54 @@ def test_awac_missing_key(tmp_path):
             allow_pickle=True)
     with pytest.raises(data.DatasetError, match="missing key 'next_observations'"):
         data.load_dataset("door-binary", str(path))
+
+
+def _awac_demo(path, rewards, steps=6):
+    """One AWAC-format demonstration as pen2_sparse.npy stores it: per-step dicts, `steps` steps, the given rewards."""
+    obs = np.random.default_rng(3).normal(size=(steps + 1, 45))
+    states = [{"observation": o, "state_observation": o} for o in obs]
+    traj = dict(observations=states[:-1], next_observations=states[1:], actions=np.zeros((steps, 24)),
+                rewards=np.asarray(rewards, dtype=np.float64), terminals=np.zeros(steps))
+    np.save(path, np.array([traj], dtype=object), allow_pickle=True)
+    return obs
+
+
+def test_awac_one_reward_more_than_steps_is_read_as_wsrl_reads_it(tmp_path):
+    """AWAC's real demonstration files hold steps + 1 rewards; WSRL keeps the first `steps` of them
+    (wsrl/envs/adroit_binary_dataset.py, `rewards[:N]`). Dropping the first instead would keep 6 rows here, its
+    successes one step earlier."""
+    path = tmp_path / "pen2_sparse.npy"
+    obs = _awac_demo(path, [-1, -1, -1, -1, 0, -1, 0])  # 6 steps, 7 rewards: the last success is the extra reward
+    loaded = data.load_dataset("pen-binary", str(path))
+    assert len(loaded) == 5  # cut after step 4, the last success of rewards[:6]
+    np.testing.assert_array_equal(loaded.terminals, [0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(loaded.observations, obs[:5].astype(np.float32))
+    np.testing.assert_array_equal(loaded.next_observations, obs[1:6].astype(np.float32))
+    for rewards, held in (([-1] * 5 + [0] * 3, "rewards 8"), ([-1, -1, 0, -1, 0], "rewards 5")):  # any other count
+        _awac_demo(path, rewards)
+        with pytest.raises(data.DatasetError) as err:
+            data.load_dataset("pen-binary", str(path))
+        assert "trajectory 0: its keys disagree" in str(err.value) and held in str(err.value), str(err.value)
+        assert "\n" not in str(err.value)
+
+
+AWAC_PEN = SHARED / "data" / "awac" / "pen2_sparse.npy"
+
+
+@pytest.mark.skipif(not AWAC_PEN.exists(), reason=f"needs AWAC's pen demonstrations {AWAC_PEN} (the project's shared/ "
+                                                   "folder; not in a user's clone)")
+def test_awac_pen_demonstrations_load(capsys):
+    """The thesis's own pen data: 25 human demonstrations of 199 steps (200 rewards each), 17 of them reaching a
+    success; Cal-QL's processing keeps those 17, each up to its last success: 2,939 of the 4,975 rows."""
+    raw = np.load(AWAC_PEN, allow_pickle=True)
+    assert len(raw) == 25 and {len(t["actions"]) for t in raw} == {199} and {len(t["rewards"]) for t in raw} == {200}
+    loaded = data.load_dataset("pen-binary", str(AWAC_PEN))
+    jumps = np.any(loaded.next_observations[:-1] != loaded.observations[1:], axis=1)  # where one trajectory ends
+    assert len(loaded) == 2939 and int(jumps.sum()) + 1 == 17 and loaded.trajectory_ends[:-1][jumps].all()
+    assert loaded.success_fraction() == 1.0 and int(loaded.terminals.sum()) == int(sum(
+        (np.asarray(t["rewards"][:199]) == 0)[:np.flatnonzero(np.asarray(t["rewards"][:199]) == 0)[-1] + 1].sum()
+        for t in raw if (np.asarray(t["rewards"][:199]) == 0).any()))
+    assert "kept 2,939 of 4,975 rows" in capsys.readouterr().out
 
 
 def test_minari_wrong_shape_names_key_and_shapes():
