@@ -677,54 +677,63 @@ def _load_awac(task: Task, paths: list[str]) -> OfflineData:
     for path in paths:
         if not Path(path).exists():
             raise DatasetError(f"AWAC-format file {path!r} for task {task.name!r} does not exist")
-        try:
-            trajectories = np.load(path, allow_pickle=True)
-        except Exception as e:
-            raise DatasetError(f"{path!r} is not a readable AWAC .npy file (a pickled list of trajectory dicts): {e}") from e
-        if not (isinstance(trajectories, np.ndarray) and trajectories.ndim == 1 and len(trajectories)):
-            held = f"a {trajectories.shape} array" if isinstance(trajectories, np.ndarray) else type(trajectories).__name__
-            if isinstance(trajectories, np.ndarray) and trajectories.ndim == 0:
-                held = f"one {type(trajectories.item()).__name__}"
-            raise DatasetError(f"{path}: holds {held}, not a non-empty list of trajectory dicts (AWAC's format)")
-        for k, traj in enumerate(trajectories):
-            if not isinstance(traj, dict):
-                raise DatasetError(f"{path}: trajectory {k} is a {type(traj).__name__}, not a dict (AWAC's format)")
-            for key in ("observations", "next_observations", "actions", "rewards"):
-                if key not in traj:
-                    raise DatasetError(f"{path}: trajectory {k} is missing key {key!r}")
-
-            def states(key):  # demo observations may be per-step dicts holding state_observation
-                try:
-                    seq = [s["state_observation"] if isinstance(s, dict) else s for s in traj[key]]
-                    return numbers(where, key, np.stack(seq) if len(seq) else np.zeros((0, 0)))
-                except (KeyError, TypeError, ValueError) as e:
-                    raise DatasetError(f"{where}: key {key!r} is not a list of same-width state vectors ({e})") from None
-
-            where = f"{path}: trajectory {k}"
-            obs, next_obs = states("observations"), states("next_observations")
-            actions = numbers(where, "actions", traj["actions"])
-            rewards = numbers(where, "rewards", traj["rewards"]).reshape(-1)
-            if len(rewards) == len(actions) + 1:
-                # AWAC's demonstration files (pen2_sparse.npy, ...) hold one reward more than steps; WSRL keeps the
-                # first one per step and drops the last (wsrl/envs/adroit_binary_dataset.py, lines 101-105, from
-                # Cal-QL's JaxCQL/replay_buffer.py): rewards[t] stays with actions[t] and next_observations[t].
-                rewards = rewards[:len(actions)]
-            lengths = {"observations": len(obs), "next_observations": len(next_obs), "actions": len(actions),
-                       "rewards": len(rewards)}
-            if len(set(lengths.values())) > 1 or obs.shape[1:] != next_obs.shape[1:]:
-                raise DatasetError(f"{where}: its keys disagree ({', '.join(f'{key} {n}' for key, n in lengths.items())} "
-                                   f"steps; widths {obs.shape[1:]} and {next_obs.shape[1:]}): every step needs one of each")
-            for key, arr in (("observations", obs), ("next_observations", next_obs), ("actions", actions),
-                             ("rewards", rewards)):
-                refuse_non_finite(where.split(": ")[0], key, arr, f"of trajectory {k}")
-            # within a trajectory each step starts where the last one ended; a shifted column breaks every link
-            broken = int(np.any(next_obs[:-1] != obs[1:], axis=-1).sum()) if len(obs) > 1 else 0
-            if broken > (len(obs) - 1) // 2:
-                raise DatasetError(f"{where}: next_observations[t] differs from observations[t + 1] at {broken} of its "
-                                   f"{len(obs) - 1} steps: a column shifted against the others?")
+        for obs, actions, rewards, next_obs in awac_trajectories(path):
             success = rewards == 0.0  # AWAC binary rewards are -1 / 0
             parts.append((obs, actions, success - 1.0, next_obs, success, np.zeros_like(success)))
     return _assemble(task, parts, "minari", "awac:" + ",".join(paths))
+
+
+def awac_trajectories(path: str) -> list[tuple[np.ndarray, ...]]:
+    """(observations, actions, rewards, next_observations) of each trajectory of an AWAC-format .npy file, checked,
+    before Cal-QL's processing (make_dataset.py's --demos build reads the demonstrations through it too)."""
+    out = []
+    try:
+        trajectories = np.load(path, allow_pickle=True)
+    except Exception as e:
+        raise DatasetError(f"{path!r} is not a readable AWAC .npy file (a pickled list of trajectory dicts): {e}") from e
+    if not (isinstance(trajectories, np.ndarray) and trajectories.ndim == 1 and len(trajectories)):
+        held = f"a {trajectories.shape} array" if isinstance(trajectories, np.ndarray) else type(trajectories).__name__
+        if isinstance(trajectories, np.ndarray) and trajectories.ndim == 0:
+            held = f"one {type(trajectories.item()).__name__}"
+        raise DatasetError(f"{path}: holds {held}, not a non-empty list of trajectory dicts (AWAC's format)")
+    for k, traj in enumerate(trajectories):
+        if not isinstance(traj, dict):
+            raise DatasetError(f"{path}: trajectory {k} is a {type(traj).__name__}, not a dict (AWAC's format)")
+        for key in ("observations", "next_observations", "actions", "rewards"):
+            if key not in traj:
+                raise DatasetError(f"{path}: trajectory {k} is missing key {key!r}")
+
+        def states(key):  # demo observations may be per-step dicts holding state_observation
+            try:
+                seq = [s["state_observation"] if isinstance(s, dict) else s for s in traj[key]]
+                return numbers(where, key, np.stack(seq) if len(seq) else np.zeros((0, 0)))
+            except (KeyError, TypeError, ValueError) as e:
+                raise DatasetError(f"{where}: key {key!r} is not a list of same-width state vectors ({e})") from None
+
+        where = f"{path}: trajectory {k}"
+        obs, next_obs = states("observations"), states("next_observations")
+        actions = numbers(where, "actions", traj["actions"])
+        rewards = numbers(where, "rewards", traj["rewards"]).reshape(-1)
+        if len(rewards) == len(actions) + 1:
+            # AWAC's demonstration files (pen2_sparse.npy, ...) hold one reward more than steps; WSRL keeps the
+            # first one per step and drops the last (wsrl/envs/adroit_binary_dataset.py, lines 101-105, from
+            # Cal-QL's JaxCQL/replay_buffer.py): rewards[t] stays with actions[t] and next_observations[t].
+            rewards = rewards[:len(actions)]
+        lengths = {"observations": len(obs), "next_observations": len(next_obs), "actions": len(actions),
+                   "rewards": len(rewards)}
+        if len(set(lengths.values())) > 1 or obs.shape[1:] != next_obs.shape[1:]:
+            raise DatasetError(f"{where}: its keys disagree ({', '.join(f'{key} {n}' for key, n in lengths.items())} "
+                               f"steps; widths {obs.shape[1:]} and {next_obs.shape[1:]}): every step needs one of each")
+        for key, arr in (("observations", obs), ("next_observations", next_obs), ("actions", actions),
+                         ("rewards", rewards)):
+            refuse_non_finite(where.split(": ")[0], key, arr, f"of trajectory {k}")
+        # within a trajectory each step starts where the last one ended; a shifted column breaks every link
+        broken = int(np.any(next_obs[:-1] != obs[1:], axis=-1).sum()) if len(obs) > 1 else 0
+        if broken > (len(obs) - 1) // 2:
+            raise DatasetError(f"{where}: next_observations[t] differs from observations[t + 1] at {broken} of its "
+                               f"{len(obs) - 1} steps: a column shifted against the others?")
+        out.append((obs, actions, rewards, next_obs))
+    return out
 
 
 def _assemble(task: Task, parts: list[tuple], layout: str, source: str) -> OfflineData:

@@ -2,6 +2,7 @@
 
   python algos/make_dataset.py pointmaze-medium   # planner + PD controller data (protocol §4)
   python algos/make_dataset.py door-binary        # AWAC recipe from the DAPG expert (protocol §3)
+  python algos/make_dataset.py pen-binary --demos ../shared/data/awac/pen2_sparse.npy   # AWAC's human demos + BC
 
 A build writes into a staging folder next to the cache and moves the finished dataset into place,
 so an interrupted build leaves nothing in the cache. `--force` replaces an existing dataset.
@@ -292,17 +293,74 @@ def train_bc(observations: np.ndarray, actions: np.ndarray, steps: int, seed: in
     return act
 
 
+def human_demo_episodes(path: str) -> list[dict]:
+    """AWAC's demonstrations (e.g. pen2_sparse.npy) as Minari episodes, read through the loader's checks and with its
+    alignment of rewards (data.awac_trajectories: the first reward per step, as WSRL reads them)."""
+    episodes = []
+    for obs, actions, rewards, next_obs in data.awac_trajectories(path):
+        success = rewards == 0.0
+        n = len(actions)
+        episodes.append(dict(observations=np.concatenate([obs, next_obs[-1:]]).astype(np.float32),
+                             actions=actions.astype(np.float32), rewards=success - 1.0, terminations=np.zeros(n, bool),
+                             truncations=np.arange(n) == n - 1, infos={"success": np.concatenate([[False], success])}))
+    return episodes
+
+
+def action_stats(episodes: list[dict]) -> tuple[float, float, float, float]:
+    """How widely and how fast a half's actions move: the std of each action dimension within a trajectory (its mean,
+    min and max over dimensions, averaged over trajectories) and the mean step-to-step change |a[t+1] - a[t]|."""
+    spread = np.mean([ep["actions"].std(0) for ep in episodes], axis=0)  # [A]
+    change = np.mean(np.concatenate([np.abs(np.diff(ep["actions"], axis=0)).mean(1) for ep in episodes]))
+    return float(spread.mean()), float(spread.min()), float(spread.max()), float(change)
+
+
+def _half_line(name: str, episodes: list[dict]) -> str:
+    success = np.mean([ep["infos"]["success"].any() for ep in episodes])
+    mean, low, high, change = action_stats(episodes)
+    return (f"  {name:28s} {len(episodes):4d} episodes  success {success:.2f}  action spread {mean:.3f} "
+            f"(dimensions {low:.3f}-{high:.3f})  step-to-step change {change:.3f}")
+
+
+def _stand_in_halves(task, num_expert: int = 25) -> list[tuple[str, list[dict]]]:
+    """The stand-in dataset's two halves from the local cache, for the comparison lines (none if not built)."""
+    if not (data.minari_root() / task.default_dataset / "data").exists():
+        return []
+    import minari
+
+    episodes = [dict(actions=np.asarray(ep.actions), infos={"success": np.asarray(ep.infos["success"])})
+                for ep in minari.load_dataset(task.default_dataset).iterate_episodes()]
+    return [("stand-in: DAPG expert + noise", episodes[:num_expert]), ("stand-in: its BC rollouts", episodes[num_expert:])]
+
+
+# AWAC's launchers roll the hand tasks out for max_path_length 200 steps (pen-binary-v0 included: its demonstrations
+# hold 199 steps); a --demos build's BC half uses it, where the stand-in's uses the task's horizon.
+AWAC_MAX_PATH_LENGTH = 200
+
+
 def build_adroit(task_name: str, policy_path: Path | None = None, num_expert: int = 25, num_bc: int = 500,
-                 bc_noise: float = 0.1, bc_steps: int = 3000, seed: int = 0, force: bool = False) -> None:
+                 bc_noise: float = 0.1, bc_steps: int = 3000, seed: int = 0, force: bool = False,
+                 demos: str | None = None, bc_horizon: int | None = None) -> None:
+    """The stand-in (demos None): DAPG expert rollouts + BC rollouts, as generated/{task}-v0. With `demos` (AWAC's
+    human demonstrations, e.g. pen2_sparse.npy): those demonstrations + rollouts of a BC policy trained on them, as
+    generated/{task}-human-v0 (the thesis's data, its BC half rebuilt)."""
     import gymnasium as gym
 
     task = data.get_task(task_name)
-    policy_path = policy_path or DAPG_DIR / f"{task_name.split('-')[0]}-v0.pickle"
-    expert = DapgPolicy(Path(policy_path))
-    env = data.TaskEnv(task, "minari", train=False)
+    if demos is None:
+        policy_path = policy_path or DAPG_DIR / f"{task_name.split('-')[0]}-v0.pickle"
+        expert = DapgPolicy(Path(policy_path))
+        env = data.TaskEnv(task, "minari", train=False, horizon=bc_horizon)
+    else:
+        try:
+            expert_eps = human_demo_episodes(demos)
+        except data.DatasetError as e:
+            raise SystemExit(f"error: --demos {demos}: {e}") from None
+        num_expert = len(expert_eps)
+        env = data.TaskEnv(task, "minari", train=False, horizon=bc_horizon or AWAC_MAX_PATH_LENGTH)
     rng = np.random.default_rng(seed)
     t0 = time.time()
-    expert_eps = [adroit_rollout(env, expert.mean_action, rng, expert.std) for _ in range(num_expert)]
+    if demos is None:
+        expert_eps = [adroit_rollout(env, expert.mean_action, rng, expert.std) for _ in range(num_expert)]
     obs = np.concatenate([ep["observations"][:-1] for ep in expert_eps])
     act = np.concatenate([ep["actions"] for ep in expert_eps])
     bc_policy = train_bc(obs, act, bc_steps, seed)
@@ -312,13 +370,38 @@ def build_adroit(task_name: str, policy_path: Path | None = None, num_expert: in
     bc_success = np.mean([ep["infos"]["success"].any() for ep in bc_eps])
     episodes = expert_eps + bc_eps
     space = gym.spaces.Box(-np.inf, np.inf, (task.obs_dim,), np.float32)
-    write_minari(task.default_dataset, episodes, space, gym.spaces.Box(-1.0, 1.0, (task.action_dim,), np.float32),
-                 f"{task_name}: {num_expert} DAPG expert episodes (noise = policy std) + {num_bc} BC rollouts "
-                 f"(noise {bc_noise}), binary rewards, seed {seed}", force=force, env=env.env)
+    if demos is None:
+        dataset_id = task.default_dataset
+        description = (f"{task_name}: {num_expert} DAPG expert episodes (noise = policy std) + {num_bc} BC rollouts "
+                       f"(noise {bc_noise}), binary rewards, seed {seed}")
+    else:
+        dataset_id = human_dataset_id(task_name)
+        description = (f"{task_name}: the {num_expert} AWAC human demonstrations of {Path(demos).name} + {num_bc} "
+                       f"rollouts of a BC policy trained on them ({bc_steps} steps; action noise {bc_noise}; "
+                       f"{env.horizon} steps each), binary rewards, seed {seed}")
+        stand_in = _stand_in_halves(task)  # read before the write: a --force build of another id leaves it alone
+    write_minari(dataset_id, episodes, space, gym.spaces.Box(-1.0, 1.0, (task.action_dim,), np.float32),
+                 description, force=force, env=env.env)
     n = sum(len(ep["actions"]) for ep in episodes)
-    print(f"[make_dataset] {task.default_dataset}: expert part {num_expert} episodes, success {expert_success:.2f}; "
-          f"BC part {num_bc} episodes, success {bc_success:.2f}; {n} transitions "
-          f"before Cal-QL processing, built in {time.time() - t0:.0f}s")
+    if demos is None:
+        print(f"[make_dataset] {task.default_dataset}: expert part {num_expert} episodes, success {expert_success:.2f}; "
+              f"BC part {num_bc} episodes, success {bc_success:.2f}; {n} transitions "
+              f"before Cal-QL processing, built in {time.time() - t0:.0f}s")
+        return
+    print(f"[make_dataset] {dataset_id}: {n} transitions before Cal-QL processing, built in {time.time() - t0:.0f}s "
+          f"-> {data.minari_root() / dataset_id}")
+    print(_half_line("human demonstrations", expert_eps))
+    print(_half_line("their BC rollouts", bc_eps))
+    for name, half in stand_in:
+        print(_half_line(name, half))
+    if not stand_in:
+        print(f"  (the stand-in {task.default_dataset} is not in {data.minari_root()}: build it with "
+              f"python algos/make_dataset.py {task_name} for its lines)")
+
+
+def human_dataset_id(task_name: str) -> str:
+    """The Minari id of a --demos build: AWAC's human demonstrations + their BC rollouts (pass it as --dataset)."""
+    return f"generated/{task_name}-human-v0"
 
 
 def main() -> None:
@@ -331,7 +414,13 @@ def main() -> None:
     p.add_argument("--noise", type=float, default=0.5, help="PointMaze Gaussian action noise")
     p.add_argument("--degraded-fraction", type=float, default=0.33, help="PointMaze share of degraded episodes")
     p.add_argument("--policy-path", type=Path, default=None, help=f"DAPG policy pickle (default {DAPG_DIR}/<task>-v0.pickle)")
-    p.add_argument("--num-expert", type=int, default=25, help="adroit: expert episodes")
+    p.add_argument("--num-expert", type=int, default=None, help="adroit: expert episodes (default 25; not with --demos)")
+    p.add_argument("--demos", default=None, help="adroit: AWAC's human demonstrations (e.g. ../shared/data/awac/"
+                   "pen2_sparse.npy): build generated/<task>-human-v0 from them and rollouts of a BC policy trained on "
+                   "them, instead of the DAPG expert's stand-in")
+    p.add_argument("--bc-horizon", type=int, default=None,
+                   help=f"adroit: steps per rollout (default: the task's horizon; with --demos {AWAC_MAX_PATH_LENGTH}, "
+                        "AWAC's max_path_length)")
     p.add_argument("--num-bc", type=int, default=500, help="adroit: BC-policy rollouts")
     p.add_argument("--bc-noise", type=float, default=0.1, help="adroit: Gaussian noise on the BC policy's actions")
     p.add_argument("--bc-steps", type=int, default=3000, help="adroit: BC training steps")
@@ -339,10 +428,17 @@ def main() -> None:
     if args.task not in builders:
         p.error(f"cannot build {args.task!r} here; buildable tasks: {', '.join(builders)}")
     if data.get_task(args.task).domain == "pointmaze":
+        if args.demos is not None or args.bc_horizon is not None:
+            p.error("--demos and --bc-horizon are for the adroit binary tasks")
         build_pointmaze(args.task, args.num_transitions, args.seed, args.noise, args.degraded_fraction, args.force)
     else:
-        build_adroit(args.task, args.policy_path, args.num_expert, args.num_bc, args.bc_noise, args.bc_steps,
-                     args.seed, args.force)
+        if args.demos is not None and (args.num_expert is not None or args.policy_path is not None):
+            p.error("--demos takes the demonstrations from its file: --num-expert and --policy-path are for the "
+                    "DAPG expert's stand-in")
+        if args.bc_horizon is not None and args.bc_horizon < 1:
+            p.error(f"--bc-horizon {args.bc_horizon}: steps per rollout, at least 1")
+        build_adroit(args.task, args.policy_path, 25 if args.num_expert is None else args.num_expert, args.num_bc,
+                     args.bc_noise, args.bc_steps, args.seed, args.force, args.demos, args.bc_horizon)
 
 
 if __name__ == "__main__":
