@@ -34,16 +34,19 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
+import data  # noqa: E402 (the tasks' default datasets)
+
 THESIS_ONLINE_STEPS = 400_000
 EARLY_WINDOW = 100_000 / THESIS_ONLINE_STEPS  # the catastrophic-failure window, as a fraction
 LATE_START = 350_000 / THESIS_ONLINE_STEPS  # start of the asymptotic window and the F.2 step
 
-# Run settings that never tell two variants apart: paths, hardware, and what only logs or saves (a run's
+# Run settings that never tell two variants apart: paths (`dataset` is compared by what it names: dataset_name), hardware, and what only logs or saves (a run's
 # numbers are the same with and without --diagnostics, at any --log-every or --eval-envs; tested), and the
 # speed options that compute the same function (--compile, and older runs' --factor-first-layer: other float rounding).
 NOT_A_SETTING = {"seed", "run_dir", "resume", "load_offline", "threads", "device", "track", "wandb_project", "env",
                  "eval_starts",  # which start states the evaluations played: the table's --eval-starts picks one
-                 "dataset", "compile", "compile_mode", "diagnostics", "snapshot_every", "snapshot_until", "log_every",
+                 "compile", "compile_mode", "diagnostics", "snapshot_every", "snapshot_until", "log_every",
                  "checkpoint_every", "eval_envs", "save_offline_every", "factor_first_layer", "overwrite"}
 METRICS = ("offline", "cf_early", "cf_all", "asymptotic", "final", "final_350", "end", "hours")
 WINDOWS = ("scaled", "thesis")
@@ -183,13 +186,26 @@ def run_metrics(run: Run, windows: str = "scaled") -> dict[str, float]:
             "hours": float(run.wall[-1] - run.wall[0]) / 3600 if steps[-1] >= n else math.nan}
 
 
+def dataset_name(config: dict) -> str | None:
+    """The data a run trained on, the same on every machine: the Minari id (the task's default where config.json
+    says null), or a dataset file's name without its folder (files are stored absolute)."""
+    dataset = config.get("dataset")
+    if dataset is None:
+        return data.TASKS[config["env"]].default_dataset if config.get("env") in data.TASKS else None
+    if dataset.endswith((".hdf5", ".h5", ".npy")) or ".npy," in dataset:
+        return ",".join(Path(part).name for part in dataset.split(","))
+    return dataset
+
+
 def settings(run: Run) -> dict:
     """What makes a variant: the run's config less seed/paths/device, plus its offline job's settings."""
     out = {k: v for k, v in run.config.items() if k not in NOT_A_SETTING}
+    if "dataset" in out:
+        out["dataset"] = dataset_name(run.config)
     offline_config = Path(run.config.get("load_offline") or "").parent / "config.json"
     if run.config.get("load_offline") and offline_config.is_file():
         for k, v in json.loads(offline_config.read_text()).items():
-            if k not in NOT_A_SETTING and k not in ("online_steps", "eval_every", "eval_episodes"):
+            if k not in NOT_A_SETTING and k not in ("online_steps", "eval_every", "eval_episodes", "dataset"):
                 out[f"offline.{k}"] = v
     return out
 

@@ -143,6 +143,19 @@ def test_tables_refuse_one_run_counted_twice_and_aggregate_over_the_tasks_every_
     assert table["aggregates"][("F.1", "cql")]["mean"] == pytest.approx(table["cells"][("F.1", "pen-binary", "cql")]["mean"])
 
 
+def test_two_datasets_are_two_columns_and_the_default_is_named(tmp_path):
+    """config.json's dataset tells the stand-in (null: the task's default) from the thesis's data; a dataset file is
+    compared by its name, not by the folder it was read from on one machine."""
+    stand_in = write_run(tmp_path / "a" / "s0", dataset=None)
+    human = write_run(tmp_path / "b" / "s0", dataset="generated/pen-binary-human-v0")
+    named = write_run(tmp_path / "c" / "s0", dataset="generated/pen-binary-v0")  # the default, given by name
+    labels = metrics.label_runs([metrics.read_run(r) for r in (stand_in, human, named)])
+    assert labels[stand_in] == labels[named] == "cql dataset=generated/pen-binary-v0"
+    assert labels[human] == "cql dataset=generated/pen-binary-human-v0"
+    files = [write_run(tmp_path / f"d{k}" / "s0", seed=k, dataset=f"/machine{k}/data/pen2_sparse.npy") for k in (1, 2)]
+    assert len(set(metrics.label_runs([metrics.read_run(r) for r in files]).values())) == 1
+
+
 def test_tables_columns_best_cells_and_flags(tmp_path, capsys):
     runs = comparison(tmp_path)
     text = tables.main([str(r) for r in runs] + ["-o", str(tmp_path / "out")])
