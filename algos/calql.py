@@ -46,15 +46,16 @@ PosInt = Annotated[int, "int >= 1"]
 Positive = Annotated[float, "> 0"]
 NonNeg = Annotated[float, ">= 0"]
 Unit = Annotated[float, "in [0, 1]"]
+Seed = Annotated[int, "int in [0, 2^32)"]
 
 
 @dataclass
 class Args:
     # GENERAL
     env: str = "pointmaze-umaze"  # task name; `python algos/data.py` lists the 12 tasks
-    seed: NonNegInt = 0  # seed of torch, the batches and the env resets
+    seed: Seed = 0  # seed of torch, numpy, the batches and the env resets (numpy takes seeds below 2^32)
     dataset: Optional[str] = None  # Minari id, D4RL .hdf5 or AWAC .npy paths (a,b); default the task's
-    run_dir: Optional[str] = None  # where the run writes; default runs/{env}__{algo}__s{seed}__{time}
+    run_dir: Optional[str] = None  # where the run writes; default runs/{env}__{algo}__s{seed}__{time}-{pid}
     resume: Optional[str] = None
     """RUN_DIR of an interrupted run, continued from its last checkpoint and config.json; only --online-steps
     (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project may differ"""
@@ -760,6 +761,9 @@ from typing import NoReturn  # noqa: E402
 
 import tyro  # noqa: E402
 
+# Checkpoints are loaded weights_only (tensors and plain values); those of earlier versions hold torch.__version__
+# itself, a str subclass, which is as safe.
+torch.serialization.add_safe_globals([torch.torch_version.TorchVersion])
 DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
     "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
@@ -767,7 +771,8 @@ DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, wh
     ">= 0": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
     "in [0, 1]": (lambda v: 0 <= v <= 1, "in [0, 1]"),
     "in (0, 1]": (lambda v: 0 < v <= 1, "in (0, 1]"), "in (0, 1)": (lambda v: 0 < v < 1, "in (0, 1)"),
-    "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)"), "finite": (math.isfinite, "a finite number")}
+    "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)"), "finite": (math.isfinite, "a finite number"),
+    "int in [0, 2^32)": (lambda v: 0 <= v < 2**32, "a whole number in [0, 2^32)")}
 
 
 def refuse(message: str) -> NoReturn:
@@ -832,16 +837,10 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         refuse(data.unknown_task(env))
     args = absolute_paths(parse_flags(argv, preset(env)))
     if args.resume:  # an interrupted run continues with the settings it started with
-        if not (Path(args.resume) / "config.json").exists():
-            refuse(f"--resume {args.resume}: no config.json there, so it is not a run directory of algos/")
-        try:
-            json.loads((Path(args.resume) / "config.json").read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            refuse(f"--resume {args.resume}: its config.json is not valid JSON ({e})")
         config = run_config(Path(args.resume))
         if config is None:
-            refuse(f"--resume {args.resume}: its config.json is not one a run of algos/ wrote (without the keys every "
-                   f"run writes: {', '.join(RUN_KEYS)}, or another algo)")
+            refuse(f"--resume {args.resume}: no config.json there that a run of algos/ wrote (a JSON object with the keys "
+                   f"{', '.join(RUN_KEYS)}), so it is not a run directory")
         made_by = config.pop("algo")
         if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
             refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
@@ -850,12 +849,12 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         if unknown:
             refuse(f"--resume {args.resume}: its config.json has flags this {ALGO}.py does not know "
                    f"({', '.join(unknown)}): written by another version")
-        for key in ("critic_hidden", "actor_hidden", "maze_start", "maze_goal"):  # JSON turned tuples into lists
-            config[key] = tuple(config[key]) if config[key] is not None else None
         named = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}  # --x-y[=v], --no-x-y
         passed = {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in named}
+        # config.json parsed as the flags it records, so that tyro checks every value's type (a hand edit included);
         # a flag not passed keeps the run's value (its --threads too: another thread count is not bitwise)
-        resumed = Args(**{**config, "resume": args.resume, **{k: getattr(args, k) for k in RESUME_FLAGS & passed}})
+        saved = parse_flags(config_flags(config), preset(config.get("env", env)), f"--resume {args.resume}: config.json: ")
+        resumed = dataclasses.replace(saved, **{k: getattr(args, k) for k in RESUME_FLAGS & passed})  # --resume too
         changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
         if changed:
             refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so "
@@ -866,9 +865,21 @@ def resolve_args(argv: list[str] | None = None) -> Args:
     return args
 
 
-def parse_flags(argv: list[str], default: Args) -> Args:
+def config_flags(config: dict) -> list[str]:
+    """A run's config.json as the command line that gives its settings (None as tyro's "None")."""
+    argv = []
+    for name, value in config.items():
+        flag = f"--{name.replace('_', '-')}"
+        if isinstance(value, bool):
+            argv.append(flag if value else f"--no-{name.replace('_', '-')}")
+        else:
+            argv += [flag, *map(str, value if isinstance(value, list) else [value])]
+    return argv
+
+
+def parse_flags(argv: list[str], default: Args, where: str = "") -> Args:
     """tyro's parse over the task's preset; a flag it cannot parse is refused in one line (tyro draws a box of up to
-    11), with its first suggestion for a mistyped name."""
+    11), with its first suggestion for a mistyped name; where: what was parsed, when not the command line."""
     said = io.StringIO()
     try:
         with contextlib.redirect_stderr(said):
@@ -880,7 +891,7 @@ def parse_flags(argv: list[str], default: Args) -> Args:
         parts = " ".join(lines).split("─" * 8)  # the box's sections: the message, the flag's help, ...
         message = " ".join(parts[0].split()) or "the flags cannot be parsed"
         guess = next((part.split(":", 1)[1].split()[0] for part in parts if "Perhaps you meant:" in part), "")
-        refuse(f"{message}{f'; perhaps you meant {guess}' if guess else ''} (--help lists every flag)")
+        refuse(f"{where}{message}{f'; perhaps you meant {guess}' if guess else ''} (--help lists every flag)")
 
 
 def absolute_paths(args: Args) -> Args:
@@ -1031,7 +1042,10 @@ def check_run_dir(args: Args) -> Path:
     """The run directory (--resume, --run-dir, or a new one under runs/), checked before anything loads: a place that
     cannot be written, or a --run-dir that already holds files (another run's, or the user's own), is refused in one
     line; --resume continues a run there, --overwrite replaces a run's files."""
-    run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}")
+    default = f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}-{os.getpid()}"  # two in one second differ
+    run_dir = Path(args.resume or args.run_dir or default)
+    if any(len(part.encode()) > 255 for part in run_dir.parts):
+        refuse(f"--run-dir {str(run_dir)[:60]}...: holds a name of over 255 bytes, which no file system takes")
     flag = "--resume" if args.resume else "--run-dir"
     existing = run_dir
     while not existing.exists() and existing != existing.parent:
@@ -1045,11 +1059,11 @@ def check_run_dir(args: Args) -> Path:
     held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if existing == run_dir else []
     if held and not args.resume:
         check_replaceable(run_dir, args.overwrite)
-    if args.resume and "final.pt" in held:
-        saved = json.loads((run_dir / "config.json").read_text()).get("online_steps")
-        if saved != args.online_steps:
-            refuse(f"--resume {run_dir} --online-steps {args.online_steps}: the run finished at {saved} (final.pt and "
-                   "its last evaluation are written); start a longer one with a fresh --run-dir")
+    if args.resume and "checkpoint.pt" not in held and {"final.pt", "offline.pt"} & set(held):
+        # a finished run whose checkpoint.pt was deleted (it holds the online buffer) is not trained again over its files
+        refuse(f"--resume {run_dir}: no checkpoint.pt to continue from, but the run's results are there "
+               f"({', '.join(sorted({'final.pt', 'offline.pt'} & set(held)))}): --resume never starts a run again over "
+               "them; to train it again, remove the folder (rm -r) and start it anew")
     return run_dir
 
 
@@ -1121,13 +1135,10 @@ def start_fresh(args: Args, run_dir: Path) -> None:
 
 def lengthen(args: Args, run_dir: Path, state: dict) -> None:
     """--resume with --online-steps: an unfinished run continues to the new length (config.json says so), as if it
-    had started with it; a finished run, or a length below the step reached, is refused."""
+    had started with it (a finished run says so, and stays as it is); a length below the step reached is refused."""
     config = json.loads((run_dir / "config.json").read_text())
-    if config["online_steps"] == args.online_steps:
+    if config["online_steps"] == args.online_steps or state.get("finished"):
         return
-    if state.get("finished"):  # check_run_dir refuses it first, where final.pt is there
-        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: the run finished at {config['online_steps']}; "
-               "start a longer one with a fresh --run-dir")
     reached = state["step"] if state["phase"] != "offline" else 0
     if args.online_steps < reached:
         refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
@@ -1163,20 +1174,22 @@ def load_agent_state(agent: Agent, state: dict) -> None:
 
 
 def read_checkpoint(path: Path | str, flag: str) -> dict:
-    """A checkpoint read to the CPU, or a one-line refusal naming the file that is missing or not a checkpoint."""
+    """A checkpoint read to the CPU, or a one-line refusal naming the file: missing; damaged (a member whose CRC is
+    wrong: a flipped bit is not trained on); not a torch archive; holding anything but tensors and plain values
+    (weights_only: unpickling an object could run code; checkpoints are passed around); NaN or inf weights."""
     if not Path(path).is_file():
-        refuse(f"{flag} {path}: no such file")
+        refuse(f"{flag} {path}: {'a folder, not a checkpoint file' if Path(path).is_dir() else 'no such file'}")
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch's own message speaks of zip archives and pickles
-        try:  # a whole archive (every member's CRC right) that this torch cannot read is not a partial copy
-            with zipfile.ZipFile(path) as archive:
-                whole = archive.testzip() is None
-        except (zipfile.BadZipFile, OSError, EOFError):
-            whole = False
-        refuse(f"{flag} {path}: " + (f"a complete torch archive that this torch {torch.__version__} cannot read "
-               f"({type(e).__name__}): written by another torch version? load it there, or start again" if whole else
-               f"not a readable checkpoint ({type(e).__name__}): a partial copy, or another kind of file"))
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()  # the first member whose CRC does not match, or None
+        if damaged is not None:
+            raise ValueError(f"its member {damaged} fails its CRC check: damaged; copy it again or give an earlier one")
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch's own message, first line: a partial copy, another kind of file, ...
+        unsafe = re.search(r"GLOBAL [\w.]+", str(e))  # what weights_only would not unpickle
+        refuse(f"{flag} {path}: " + (f"holds a pickled object, not only tensors and plain values ({unsafe[0]}): not "
+               "loaded, as unpickling it could run code" if unsafe else
+               f"not a checkpoint this torch can read ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"))
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("agent"), dict):
         refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
     bad = non_finite_tensors(checkpoint["agent"])
@@ -1225,6 +1238,24 @@ def check_architecture(checkpoint: dict, path: Path | str, expected: dict, flag:
             else " (was config.json edited, or the checkpoint copied from another run?)"))
 
 
+def run_identity(args: Args) -> dict:
+    """The settings that make a run this one (not what --resume may change, nor the folder's path), as JSON holds
+    them: checkpoint.pt records them, so that a checkpoint copied in from another run is refused."""
+    skip = RESUME_FLAGS | {"run_dir", "overwrite"}
+    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in skip}))
+
+
+def check_same_run(checkpoint: dict, path: Path, args: Args) -> None:
+    """--resume: checkpoint.pt must be the run's own (a checkpoint older than this check records no run: taken as
+    the folder's; a setting only one side knows is newer than the other and not compared)."""
+    saved, mine = checkpoint.get("run"), run_identity(args)
+    differ = [k for k in sorted(set(saved or {}) & set(mine)) if saved[k] != mine[k]]
+    if differ:
+        refuse(f"--resume: {path} is another run's checkpoint than its folder's config.json says ("
+               + "; ".join(f"{k}: checkpoint {saved[k]!r}, config.json {mine[k]!r}" for k in differ[:3])
+               + "): copied from another run, or config.json edited? put that run's own files back, or start again")
+
+
 def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                      offline_checkpoint: dict | None, expected: dict, device: torch.device) -> dict | None:
     """The run's state at its start: an interrupted run's from its checkpoint.pt (--resume: the agent, the online
@@ -1239,6 +1270,7 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     if args.resume and checkpoint_path.exists():
         checkpoint = read_checkpoint(checkpoint_path, "--resume")
         check_architecture(checkpoint, checkpoint_path, expected, "--resume")
+        check_same_run(checkpoint, checkpoint_path, args)
         lengthen(args, run_dir, checkpoint["state"])
         load_agent_state(agent, checkpoint["agent"])
         online_buffer.load_state_dict(checkpoint["online_buffer"])
@@ -1293,8 +1325,8 @@ class Run:
     - a non-finite loss stops the run without a host sync per update: updated() ORs each loss's non-finiteness
       into flags on the device, check_finite() reads them (every --log-every steps and before anything is saved),
       naming the loss and the steps it happened between, so nothing trained after it reaches a checkpoint;
-    - SIGTERM (Slurm's preemption, scancel) and SIGUSR1 (sbatch --signal=USR1@120, before the time limit) are
-      noted; the next safe point (offline: after the update; online: at the end of the episode, as an
+    - SIGTERM (Slurm's preemption, scancel), SIGUSR1 (sbatch --signal=USR1@120, before the time limit) and SIGINT
+      (Ctrl-C) are noted; the next safe point (offline: after the update; online: at the end of the episode, as an
       environment's state is not saved) writes checkpoint.pt and exits with status 128 + the signal's number,
       and --resume continues exactly where it stopped."""
 
@@ -1316,8 +1348,14 @@ class Run:
         self.received: int | None = None  # the signal to stop at
         self.handlers = {}  # the handlers before the run's, put back at its end
         if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
-            for signum in (signal.SIGTERM, signal.SIGUSR1):
-                self.handlers[signum] = signal.signal(signum, lambda signum, frame: setattr(self, "received", signum))
+            for signum in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+                self.handlers[signum] = signal.signal(signum, self.stop_requested)
+
+    def stop_requested(self, signum: int, frame) -> None:
+        """A signal to stop, acted on at the next safe point; a second Ctrl-C stops at once, with no checkpoint."""
+        if signum == signal.SIGINT and self.received == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signum
 
     def evaluate(self, phase: str, step: int) -> None:
         """One evaluation of the actor under --eval-starts (evaluations()): evals.csv, TensorBoard and stdout."""
@@ -1331,11 +1369,11 @@ class Run:
         state, agent, path = self.state, self.agent, self.run_dir / name
         state["train_time"] = self.logger.train_time()  # over every process of the run (Table C.2)
         self.check_finite(state["phase"], state["step"])
-        written_by = {"algo": ALGO, "architecture": self.expected, "torch_version": torch.__version__}
+        written_by = {"algo": ALGO, "architecture": self.expected, "torch_version": str(torch.__version__)}
         if name == "checkpoint.pt":
             device = self.online_buffer.columns["obs"].device
             write_atomic({"agent": agent_state(agent), "online_buffer": self.online_buffer.state_dict(),
-                          "torch_rng": torch.get_rng_state(), "state": state, **written_by,
+                          "torch_rng": torch.get_rng_state(), "state": state, "run": run_identity(self.args), **written_by,
                           "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
         else:
             write_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
@@ -1424,7 +1462,7 @@ def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
 def frozen_critic(agent: Agent, offline_path: Path, device: torch.device) -> CriticEnsemble:
     """The offline critic Q_off, frozen: a copy (no RNG draw, as for pi_off) loaded from the offline checkpoint."""
     critic = copy.deepcopy(agent.critic).requires_grad_(False)
-    critic.load_state_dict(torch.load(offline_path, map_location=device, weights_only=False)["agent"]["critic"])
+    critic.load_state_dict(torch.load(offline_path, map_location=device, weights_only=True)["agent"]["critic"])
     return critic
 
 
@@ -1624,3 +1662,6 @@ if __name__ == "__main__":
     except NonFiniteLoss as diverged:  # not bad input, a run that diverged: one line, with where to go on from
         print(f"error: {diverged}", file=sys.stderr)
         raise SystemExit(1)
+    except KeyboardInterrupt:  # Ctrl-C before the run started, or twice: stopped with no checkpoint written now
+        print("error: interrupted (Ctrl-C); --resume continues from the last checkpoint, if any", file=sys.stderr)
+        raise SystemExit(130)

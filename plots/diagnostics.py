@@ -60,7 +60,7 @@ def build_agent(run_dir: Path, device="cpu"):
     fields = {f.name: f for f in dataclasses.fields(module.Args)}
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k in fields}
     args = module.Args(**values)
-    final = torch.load(run_dir / "final.pt", map_location=device, weights_only=False)
+    final = torch.load(run_dir / "final.pt", map_location=device, weights_only=True)
     arch = final["architecture"]
     make = getattr(module, "make_iql_agent", None) or module.make_agent
     return module, args, make(args, arch["obs_dim"], arch["act_dim"], torch.device(device)), final
@@ -79,13 +79,13 @@ def run_diagnostics(run_dir: Path, num_states: int = 1000, seed: int = 0) -> lis
     module, args, agent, final = build_agent(run_dir)
     offline_path = Path(args.load_offline) if args.load_offline else run_dir / "offline.pt"
     offline_actor = copy.deepcopy(agent.actor)
-    offline_actor.load_state_dict(torch.load(offline_path, map_location="cpu", weights_only=False)["agent"]["actor"])
+    offline_actor.load_state_dict(torch.load(offline_path, map_location="cpu", weights_only=True)["agent"]["actor"])
     final_critic = copy.deepcopy(agent.critic)
     final_critic.load_state_dict(final["agent"]["critic"])
-    buffer = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)["online_buffer"]
+    buffer = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)["online_buffer"]
     rows = []
     for path in snapshots:
-        snapshot = torch.load(path, map_location="cpu", weights_only=False)
+        snapshot = torch.load(path, map_location="cpu", weights_only=True)
         step = snapshot["step"]
         available = min(step, buffer["size"])
         if available == 0:

@@ -48,7 +48,7 @@ NOT_A_SETTING = {"seed", "run_dir", "resume", "load_offline", "threads", "device
                  "eval_starts",  # which start states the evaluations played: the table's --eval-starts picks one
                  "compile", "compile_mode", "diagnostics", "snapshot_every", "snapshot_until", "log_every",
                  "checkpoint_every", "eval_envs", "save_offline_every", "factor_first_layer", "overwrite"}
-METRICS = ("offline", "cf_early", "cf_all", "asymptotic", "final", "final_350", "end", "hours")
+METRICS = ("offline", "cf_early", "cf_all", "asymptotic", "final", "final_350", "end", "hours", "floor_early")
 WINDOWS = ("scaled", "thesis")
 # --eval-starts: which evaluations a table reads. fixed: the same start states at every evaluation (evals.csv's
 # success_rate, this project's bed); fresh: new ones at every evaluation, WSRL's protocol (fresh_success_rate)
@@ -183,6 +183,8 @@ def run_metrics(run: Run, windows: str = "scaled") -> dict[str, float]:
             "cf_all": float(s0 - success[steps <= span].min()) if reached_late and pretrained else math.nan,
             "asymptotic": float(late.mean()) if reached_late and len(late) else math.nan,
             "final": at(span), "final_350": at(LATE_START * span), "end": at(n),
+            "floor_early": noise_floor(float(s0), run.config.get("eval_episodes"), len(early))
+            if reached_early and pretrained else math.nan,
             "hours": float(run.wall[-1] - run.wall[0]) / 3600 if steps[-1] >= n else math.nan}
 
 
@@ -281,6 +283,34 @@ def column_labels(runs: list[Run], names: dict[str, str] | None = None,
         numeric = isinstance(level, (int, float))
         keys[c] = (rank.get(base[d], len(rank)), base[d], not numeric, level if numeric else json.dumps(level))
     return column, sorted(keys, key=keys.get), base
+
+
+def noise_floor(success: float, episodes: int | None, evaluations: int) -> float:
+    """F.5 of a policy that never changes: E[S(0) - min S(t)] over `evaluations` evaluations (step 0 included) of
+    `episodes` episodes each, every one an independent draw of Binomial(episodes, success) / episodes, as fresh start
+    states make them. A fresh-start F.5 near it is what sampling alone gives, not a drop. Exact: E[min] is the sum
+    over k of P(min >= k) / episodes."""
+    if not episodes or evaluations < 1 or math.isnan(success):
+        return math.nan
+    p = min(max(success, 0.0), 1.0)
+    cdf = np.cumsum([math.comb(episodes, k) * p ** k * (1 - p) ** (episodes - k) for k in range(episodes + 1)])
+    expected_min = sum(max(1.0 - cdf[k - 1], 0.0) ** evaluations for k in range(1, episodes + 1)) / episodes
+    return p - expected_min
+
+
+def paired_difference(a: dict, b: dict) -> dict:
+    """b - a over the seeds both have (the same seed: the same pretraining and data), their mean with a 95 % t
+    interval over those differences, and how many seeds show each sign. With 3 seeds the interval is wide (t 4.30):
+    a bootstrap over three values would be far too narrow."""
+    from scipy import stats
+
+    diffs = np.array([b[s] - a[s] for s in sorted(set(a) & set(b)) if not (math.isnan(a[s]) or math.isnan(b[s]))])
+    n = len(diffs)
+    if n == 0:
+        return {"diff": math.nan, "ci": (math.nan, math.nan), "n": 0, "above": 0, "below": 0}
+    half = float(stats.t.ppf(0.975, n - 1) * diffs.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
+    return {"diff": float(diffs.mean()), "ci": (float(diffs.mean() - half), float(diffs.mean() + half)), "n": n,
+            "above": int((diffs > 0).sum()), "below": int((diffs < 0).sum())}
 
 
 def difference_ci(a: list[float], b: list[float], reps: int = 10_000, seed: int = 0) -> dict:

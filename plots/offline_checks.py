@@ -59,7 +59,7 @@ def load_offline_agent(run_dir: Path):
     fields = {f.name for f in dataclasses.fields(module.Args)}
     args = module.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k in fields})
     try:
-        checkpoint = torch.load(run_dir / "offline.pt", map_location="cpu", weights_only=False)
+        checkpoint = torch.load(run_dir / "offline.pt", map_location="cpu", weights_only=True)
     except Exception as e:  # torch speaks of zip archives and pickles
         raise metrics.RunError(f"offline.pt is not a readable checkpoint ({type(e).__name__}): a partial copy?") from None
     arch = checkpoint["architecture"]

@@ -25,6 +25,9 @@ offline job's included, and adds a table of each column's change from the settin
 other one (F.5, success at the end, hours) with a 95 % bootstrap interval, the seeds of each level resampled
 apart:
   python plots/tables.py 2critics/*/s*/ 10critics/*/s*/ --factor num_critics --name "anchor beta0=1.0" ANCHOR
+--paired A B adds column B minus column A seed by seed (runs of one seed share their pretraining), with a 95 % t
+interval over the seeds and how many seeds show each sign. On fresh start states (--eval-starts fresh) each F.5
+cell also gives its noise floor, the F.5 that sampling alone gives a policy that never changes.
 """
 
 from __future__ import annotations
@@ -74,6 +77,7 @@ def build(runs: list[metrics.Run], windows: str = "scaled", names: dict[str, str
     labels, columns, base = metrics.column_labels(runs, names, factor)
     tasks = sorted({r.task for r in runs})
     values = defaultdict(list)  # (metric, task, column) -> per-seed values
+    by_seed = defaultdict(dict)  # (metric, task, column) -> {seed: value}, for paired differences
     seeds = defaultdict(set)
     unfinished = defaultdict(list)
     first = {}  # (task, column, seed) -> the run directory that has it
@@ -90,6 +94,7 @@ def build(runs: list[metrics.Run], windows: str = "scaled", names: dict[str, str
             unfinished[col].append(f"{r.dir} (at online step {r.steps[-1]} of {r.online_steps})")
         for k in metrics.METRICS:
             values[(k, r.task, col)].append(m[k])
+            by_seed[(k, r.task, col)][r.config["seed"]] = m[k]
     cells = {(key, task, col): metrics.seed_summary(values[(metric, task, col)])
              for key, metric, _, _ in tables_for(windows) for task in tasks for col in columns if seeds[(task, col)]}
     # across tasks only over the tasks every column has: columns over other task sets are not comparable
@@ -98,7 +103,7 @@ def build(runs: list[metrics.Run], windows: str = "scaled", names: dict[str, str
                   for key, metric, _, _ in tables_for(windows) for col in columns}
     return {"cells": cells, "aggregates": aggregates, "columns": columns, "tasks": tasks, "common_tasks": common,
             "unfinished": unfinished, "tables": tables_for(windows), "note": windows_note(runs, windows),
-            "values": values, "factor": factor, "base": {labels[r.dir]: base[r.dir] for r in runs},
+            "values": values, "by_seed": by_seed, "factor": factor, "base": {labels[r.dir]: base[r.dir] for r in runs},
             "levels": {labels[r.dir]: metrics.factor_level(r, factor) for r in runs} if factor else {}}
 
 
@@ -173,6 +178,29 @@ def improvement(table: dict, reference: str) -> list[str]:
     return out + [""]
 
 
+# the metrics a --paired table shows the difference of: (metric, title)
+PAIRED_METRICS = [("offline", "F.3 success at online step 0"), ("cf_early", "F.5 catastrophic failure (0-100K)"),
+                  ("end", "success at the end of the run")]
+
+
+def paired_markdown(table: dict, a: str, b: str) -> list[str]:
+    """Markdown rows: column b minus column a, seed by seed (metrics.paired_difference), per task and metric."""
+    for c in (a, b):
+        if c not in table["columns"]:
+            raise SystemExit(f"--paired: {c!r} is not a column; the columns: {', '.join(table['columns'])}")
+    out = [f"**Paired difference `{b}` − `{a}`** (the same seeds: the same pretraining and data; mean of the per-seed "
+           "differences, 95 % t interval over them, and the seeds whose difference is above / below 0)", "",
+           "| task | " + " | ".join(t for _, t in PAIRED_METRICS) + " |", "|---" * (len(PAIRED_METRICS) + 1) + "|"]
+    for task in table["tasks"]:
+        cells = []
+        for m, _ in PAIRED_METRICS:
+            d = metrics.paired_difference(table["by_seed"].get((m, task, a), {}), table["by_seed"].get((m, task, b), {}))
+            cells.append("–" if d["n"] == 0 else f"{d['diff']:+.2f} [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}] "
+                         f"({d['above']} above, {d['below']} below 0, of {d['n']} seeds)")
+        out.append(f"| {task} | " + " | ".join(cells) + " |")
+    return out + [""]
+
+
 def fmt(x: float, key: str) -> str:
     return "–" if math.isnan(x) else f"{x:.2f}"
 
@@ -212,6 +240,8 @@ def markdown(table: dict) -> str:
                     continue
                 text = f"{fmt(cell['mean'], key)} ± {fmt(cell['se'], key)}"
                 text = f"**{text}**" if c in best else text
+                if key == "F.5" and table.get("eval_starts") == "fresh":  # what sampling alone gives (noise floor)
+                    text += f" (floor {fmt(metrics.seed_summary(table['values'][('floor_early', task, c)])['mean'], key)})"
                 row.append(text + (f" (n={cell['n']})" if cell["n"] < most else ""))
             out.append(f"| {task} | " + " | ".join(row) + " |")
         for name, point, interval in (("mean", "mean", "mean_ci"), ("IQM", "iqm", "iqm_ci")) * (len(table["tasks"]) > 1):
@@ -222,10 +252,15 @@ def markdown(table: dict) -> str:
                            f"{a[point]:.2f} [{a[interval][0]:.2f}, {a[interval][1]:.2f}]")
             out.append(f"| {aggregate_label(table)}: {name} [95% CI] | " + " | ".join(row) + " |")
         out.append("")
+        if key == "F.5" and table.get("eval_starts") == "fresh":
+            out += ["floor: the F.5 of a policy that never changes, its success the column's F.3, scored on fresh starts "
+                    "at the runs' evaluation grid (metrics.noise_floor): a drop near it is sampling, not forgetting.", ""]
         if len(table["tasks"]) > 1 and table["common_tasks"] != table["tasks"]:
             left_out = sorted(set(table["tasks"]) - set(table["common_tasks"]))
             out += [f"‡ aggregates over the tasks every column has ({', '.join(table['common_tasks']) or 'none'}); "
                     f"left out: {', '.join(left_out)}", ""]
+    for a, b in table.get("paired", []):
+        out += paired_markdown(table, a, b)
     if table.get("reference"):
         out += improvement(table, table["reference"])
     if table.get("factor"):
@@ -276,10 +311,15 @@ def main(argv: list[str] | None = None) -> str:
     p.add_argument("--factor", default=None, metavar="SETTING",
                    help="split each column by this setting (e.g. num_critics) and add a table of each column's change "
                         "between its levels; LABEL in --name is then the label without it")
+    p.add_argument("--paired", nargs=2, action="append", metavar=("A", "B"), default=[],
+                   help="add a table of column B minus column A seed by seed (the same pretraining), with a 95 %% t "
+                        "interval (repeat for each pair; the names as printed, after --name)")
     a = p.parse_args(argv)
     runs = metrics.runs_from_arguments(a.runs, a.eval_starts)
     table = build(runs, a.windows, metrics.parse_names(a.name), a.factor)
-    table["eval_starts"] = a.eval_starts
+    table["eval_starts"], table["paired"] = a.eval_starts, [tuple(pair) for pair in a.paired]
+    for pair in table["paired"]:
+        paired_markdown(table, *pair)  # a column that is not one is refused before anything is printed
     if a.reference is not None and a.reference not in table["columns"]:
         raise SystemExit(f"--reference {a.reference!r} is not a column; the columns: {', '.join(table['columns'])}")
     table["reference"] = a.reference or ("anchor" if "anchor" in table["columns"] else None)

@@ -229,20 +229,139 @@ def test_a_checkpoint_says_what_wrote_it(pretrained, tmp_path):
             "does not fit this run: num_critics: checkpoint 3, this run 4 (was config.json edited")
 
 
-def test_a_partial_copy_is_told_apart_from_another_torch_version(pretrained):
+class RunsCode:
+    """Unpickled, it runs a shell command: what a shared offline.pt could hold (issue 67)."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_unrun(pretrained, tmp_path):
+    import anchor
+    import cql
+
+    marker = tmp_path / "pwned"
+    for name in ("offline.pt", "checkpoint.pt"):
+        checkpoint = torch.load(pretrained / name, weights_only=True)
+        torch.save({**checkpoint, "note": RunsCode(marker)}, pretrained / name)
+    refused(lambda: anchor.main(tiny_args(anchor, tmp_path, "online", load_offline=str(pretrained / "offline.pt"))),
+            "holds a pickled object, not only tensors and plain values (GLOBAL posix.system")
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])), "unpickling it could run code")
+    assert not marker.exists() and not (tmp_path / "online").exists()
+
+
+def member_data_offset(path: Path, name_ends: str) -> tuple[int, int]:
+    """(offset, size) of the stored bytes of the archive's largest member whose name ends with name_ends."""
+    with zipfile.ZipFile(path) as archive:
+        info = max((i for i in archive.infolist() if i.filename.endswith(name_ends)), key=lambda i: i.file_size)
+    raw = path.read_bytes()
+    name_len, extra_len = int.from_bytes(raw[info.header_offset + 26: info.header_offset + 28], "little"), \
+        int.from_bytes(raw[info.header_offset + 28: info.header_offset + 30], "little")
+    return info.header_offset + 30 + name_len + extra_len, info.compress_size
+
+
+def test_a_damaged_checkpoint_is_refused_not_resumed(pretrained):
     import cql
 
     path = pretrained / "checkpoint.pt"
     whole = path.read_bytes()
-    with zipfile.ZipFile(path) as archive:
-        members = [(info, archive.read(info)) for info in archive.infolist()]
-    newer = pretrained / "newer.pt"
-    with zipfile.ZipFile(newer, "w") as archive:  # the archive's format version set past what this torch reads
-        for info, content in members:
-            archive.writestr(info, b"99\n" if info.filename.endswith("/version") else content)
-    refused(lambda: cql.read_checkpoint(newer, "--resume"), "a complete torch archive that this torch")
-    path.write_bytes(whole[: len(whole) // 2])
-    refused(lambda: cql.read_checkpoint(path, "--resume"), "not a readable checkpoint (")
+    offset, size = member_data_offset(path, "/data/0")  # a tensor's bytes: torch itself would load them
+    damaged = bytearray(whole)
+    damaged[offset + size // 2] ^= 0x10
+    path.write_bytes(bytes(damaged))
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])), "fails its CRC check: damaged")
+    path.write_bytes(whole[: len(whole) // 2])  # a partial copy: torch's own first line
+    refused(lambda: cql.read_checkpoint(path, "--resume"), "not a checkpoint this torch can read (")
+    refused(lambda: cql.read_checkpoint(pretrained, "--load-offline"), "a folder, not a checkpoint file")
+
+
+def test_another_runs_checkpoint_is_refused(pointmaze_data, tmp_path):
+    """checkpoint.pt names its run: one of the same file and architecture but another seed, copied into a run's
+    folder, is refused, and so is a config.json whose seed or learning rate was edited."""
+    import cql
+
+    runs = [cql.main(tiny_args(cql, tmp_path, f"s{seed}", seed=seed, online_steps=0)) for seed in (0, 1)]
+    shutil.copy(runs[1] / "checkpoint.pt", runs[0] / "checkpoint.pt")
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(runs[0])])), "is another run's checkpoint than its "
+            "folder's config.json says (seed: checkpoint 1, config.json 0)")
+    config = json.loads((runs[1] / "config.json").read_text())
+    (runs[1] / "config.json").write_text(json.dumps({**config, "actor_lr": 0.125}))
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(runs[1])])), f"actor_lr: checkpoint {config['actor_lr']}, "
+            "config.json 0.125")
+
+
+def test_resume_never_restarts_a_run_over_its_results(pointmaze_data, tmp_path):
+    import cql
+
+    run = cql.main(tiny_args(cql, tmp_path, "run"))
+    evals = (run / "evals.csv").read_text()
+    (run / "checkpoint.pt").unlink()  # deleted to free disk: it holds the online buffer
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(run)])),
+            "no checkpoint.pt to continue from, but the run's results are there (final.pt, offline.pt)")
+    assert (run / "evals.csv").read_text() == evals and (run / "final.pt").exists()
+
+
+@pytest.mark.parametrize("edit,says", [({"threads": "two"}, "config.json: Error parsing --threads"),
+                                       ({"seed": 0.5}, "config.json: Error parsing --seed"),
+                                       ({"eval_starts": "sideways"}, "config.json: invalid choice 'sideways' for argument '--eval-starts'"),
+                                       ({"critic_hidden": 16}, "critic_hidden: checkpoint [16, 16], this run [16]"),
+                                       ({"eval_episodes": 3}, "eval_episodes: checkpoint 1, config.json 3")])
+def test_a_hand_edited_config_is_refused_in_one_line(pretrained, edit, says):
+    import cql
+
+    config = json.loads((pretrained / "config.json").read_text())
+    (pretrained / "config.json").write_text(json.dumps({**config, **edit}))
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])), says)
+
+
+def test_a_seed_numpy_cannot_take_and_an_overlong_name_are_refused(tmp_path, no_dataset):
+    import cql
+
+    refused(lambda: cql.main(tiny_args(cql, tmp_path, seed=2**32)), "--seed 4294967296: must be a whole number in [0, 2^32)")
+    refused(lambda: cql.main(tiny_args(cql, tmp_path, "x" * 256)), "holds a name of over 255 bytes")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_two_default_run_directories_started_in_one_second_differ(monkeypatch, tmp_path):
+    import cql
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cql.time, "time", lambda: 1_800_000_000.0)
+    first = cql.check_run_dir(cql.preset("pointmaze-umaze"))
+    pid = os.getpid()
+    monkeypatch.setattr(cql.os, "getpid", lambda: pid + 1)  # the second process
+    assert cql.check_run_dir(cql.preset("pointmaze-umaze")) != first
+
+
+def test_a_checkpoint_written_before_this_version_still_resumes(pointmaze_data, tmp_path, monkeypatch):
+    """Checkpoints of the version before issue 67 held torch.__version__ itself (a TorchVersion, which weights_only
+    allows by name) and named no run: such a checkpoint.pt still resumes, to the uninterrupted run's weights."""
+    import cql
+
+    full = cql.main(tiny_args(cql, tmp_path, "full"))
+    end_offline = cql.Run.end_offline
+
+    def stop_there(run):  # the run stops once the online phase's start is in checkpoint.pt
+        end_offline(run)
+        run.close()
+        raise SystemExit(0)
+
+    monkeypatch.setattr(cql.Run, "end_offline", stop_there)
+    with pytest.raises(SystemExit):
+        cql.main(tiny_args(cql, tmp_path, "stopped"))
+    monkeypatch.undo()
+    stopped = tmp_path / "stopped"
+    checkpoint = torch.load(stopped / "checkpoint.pt", weights_only=True)
+    del checkpoint["run"]
+    checkpoint["torch_version"] = torch.__version__  # the TorchVersion object, as that version saved it
+    torch.save(checkpoint, stopped / "checkpoint.pt")
+    cql.main(cql.resolve_args(["--resume", str(stopped)]))
+    a, b = (torch.load(run / "final.pt", weights_only=True)["agent"] for run in (full, stopped))
+    assert all(torch.equal(a["actor"][k], b["actor"][k]) for k in a["actor"])
+    assert all(torch.equal(a["critic"][k], b["critic"][k]) for k in a["critic"])
 
 
 # ---- 7. tables ----

@@ -17,7 +17,7 @@ from conftest import ALGO_FILES, HANG_S, ROOT, tiny_args
 
 # a value outside each domain (DOMAIN_TESTS keys, written on the flags' types)
 BAD = {"int >= 2": 1, "int >= 1": 0, "int >= 0": -1, "> 0": 0.0, ">= 0": -1.0, "in [0, 1]": 1.5, "in (0, 1]": 0.0,
-       "in (0, 1)": 1.0, "in [0, 1)": 1.0, "finite": math.nan}
+       "in (0, 1)": 1.0, "in [0, 1)": 1.0, "finite": math.nan, "int in [0, 2^32)": 2**32}
 
 
 def numeric_fields(module):
@@ -156,7 +156,7 @@ def test_checkpoints_and_run_directories_are_checked_for_what_they_are(pointmaze
     # a truncated copy: says so and which file, before the dataset loads
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(offline.read_bytes()[:1000])
-    with pytest.raises(SystemExit, match=f"--load-offline {truncated}: not a readable checkpoint"):
+    with pytest.raises(SystemExit, match=f"--load-offline {truncated}: not a checkpoint this torch can read"):
         anchor.main(tiny_args(anchor, tmp_path, "a", load_offline=str(truncated)))
     not_a_checkpoint = tmp_path / "config.pt"
     torch.save([1, 2, 3], not_a_checkpoint)
@@ -178,9 +178,9 @@ def test_checkpoints_and_run_directories_are_checked_for_what_they_are(pointmaze
             module.resolve_args(["--resume", str(source)])
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "config.json").write_text("{not json")
-    with pytest.raises(SystemExit, match="its config.json is not valid JSON"):
+    with pytest.raises(SystemExit, match="no config.json there that a run of algos/ wrote"):
         cql.resolve_args(["--resume", str(tmp_path / "broken")])
     # a truncated checkpoint.pt in a run directory
     (source / "checkpoint.pt").write_bytes((source / "checkpoint.pt").read_bytes()[:500])
-    with pytest.raises(SystemExit, match="--resume .*checkpoint.pt: not a readable checkpoint"):
+    with pytest.raises(SystemExit, match="--resume .*checkpoint.pt: not a checkpoint this torch can read"):
         cql.main(cql.resolve_args(["--resume", str(source)]))

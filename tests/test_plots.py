@@ -156,6 +156,32 @@ def test_two_datasets_are_two_columns_and_the_default_is_named(tmp_path):
     assert len(set(metrics.label_runs([metrics.read_run(r) for r in files]).values())) == 1
 
 
+def test_the_noise_floor_is_what_sampling_alone_gives():
+    """A policy that never changes, scored by fresh draws: E[S(0) - min S(t)] exactly, here beside a simulation and a
+    case by hand (one episode per evaluation, two evaluations: p - p^2)."""
+    rng = np.random.default_rng(0)
+    draws = rng.binomial(20, 0.7, size=(100_000, 41)) / 20
+    assert metrics.noise_floor(0.7, 20, 41) == pytest.approx((draws[:, 0] - draws.min(1)).mean(), abs=0.002)
+    assert metrics.noise_floor(0.3, 1, 2) == pytest.approx(0.3 - 0.09)
+    assert metrics.noise_floor(1.0, 20, 41) == 0.0 and math.isnan(metrics.noise_floor(0.5, None, 41))
+
+
+def test_a_paired_difference_is_seed_by_seed_with_a_t_interval(tmp_path):
+    a, b = {0: 0.1, 1: 0.2, 2: 0.3, 3: 0.9}, {0: 0.3, 1: 0.3, 2: 0.6}  # seed 3 has no partner: left out
+    d = metrics.paired_difference(a, b)
+    diffs = np.array([0.2, 0.1, 0.3])
+    half = 4.302652729911275 * diffs.std(ddof=1) / math.sqrt(3)
+    assert d["n"] == 3 and (d["above"], d["below"]) == (3, 0) and d["diff"] == pytest.approx(0.2)
+    assert d["ci"] == pytest.approx((0.2 - half, 0.2 + half))
+    runs = [write_run(tmp_path / f"{algo}{seed}", algo, seed=seed, success=[0.8, 0.8 - 0.1 * seed * (algo == "anchor"),
+                                                                            *CURVE[2:]]) for algo in ("cql", "anchor")
+            for seed in range(3)]
+    text = tables.main([*map(str, runs), "--paired", "cql", "anchor"])
+    assert "**Paired difference `anchor` − `cql`**" in text
+    with pytest.raises(SystemExit, match="--paired: 'iql' is not a column"):
+        tables.main([*map(str, runs), "--paired", "cql", "iql"])
+
+
 def test_tables_columns_best_cells_and_flags(tmp_path, capsys):
     runs = comparison(tmp_path)
     text = tables.main([str(r) for r in runs] + ["-o", str(tmp_path / "out")])

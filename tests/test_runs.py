@@ -118,13 +118,14 @@ def test_resume_takes_only_the_flags_it_can_honour(pointmaze_data, tmp_path, no_
                         (["--overwrite"], "--overwrite True (the run's: False)")]:
         with pytest.raises(SystemExit, match=re.escape(f"continues a run with the settings of its config.json, so {says}")):
             cql.resolve_args([*argv, *flags])
-    (run / "final.pt").write_text("")
-    with pytest.raises(SystemExit, match="the run finished at 120"):
+    (run / "final.pt").write_text("")  # its results, with no checkpoint.pt to continue from: never trained again
+    with pytest.raises(SystemExit, match="no checkpoint.pt to continue from, but the run's results are there"):
         cql.main(cql.resolve_args([*argv, "--online-steps", "400"]))
 
 
 @pytest.mark.parametrize("algo,phase,signum,lengthen", [("cql", "offline", signal.SIGTERM, False),
-                                                        ("anchor", "online", signal.SIGUSR1, True)])
+                                                        ("anchor", "online", signal.SIGUSR1, True),
+                                                        ("sac", "online", signal.SIGINT, False)])
 def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data, tmp_path, beside, algo, phase,
                                                                   signum, lengthen):
     """Signalled mid-phase, the run checkpoints at its next safe point and exits 128 + signal; resumed (and, online,
