@@ -59,8 +59,7 @@ PRETRAINED_BY = {"cql": "cql", "anchor": "cql", "porl": "cql", "calql": "calql",
 GRID_KEYS = {"root", "tasks", "seeds", "algos", "flags", "offline", "online", "algo"}
 # Flags the sweep sets itself: what names and places each run (a grid's `tasks`, `seeds` and `root`) and how it runs
 SWEEP_SETS = {"env": "`tasks`", "seed": "`seeds`", "run-dir": "`root`", "resume": "the sweep (an interrupted run resumes)",
-              "load-offline": "the sweep (each run starts from its offline job)", "overwrite": "nothing (a sweep never "
-              "overwrites a run)", "threads": "the sweep's --threads"}
+              "load-offline": "the sweep (each run starts from its offline job)", "threads": "the sweep's --threads"}
 
 
 @dataclass

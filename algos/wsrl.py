@@ -60,7 +60,6 @@ class Args:
     resume: Optional[str] = None
     """RUN_DIR of an interrupted run, continued from its last checkpoint and config.json; only --online-steps
     (longer), --device, --threads, --checkpoint-every, --log-every, --track, --wandb-project may differ"""
-    overwrite: bool = False  # with --run-dir: replace a run's files (a --run-dir holding files is refused)
     load_offline: Optional[str] = None  # an offline.pt to start from: skips the offline phase
     device: str = "auto"  # torch device; auto picks cuda when available
     compile: bool = False  # torch.compile the update step
@@ -753,17 +752,13 @@ def main(args: Args) -> Path:
 # its calls are main's run.updated, run.log, run.evaluate, run.safe_point, run.save): refusals, --resume, the run
 # directory and its lock, signals, atomic writes, checkpoints, the finite guard, the diagnostics and the logger
 # (Python looks names up when main runs, so main may call them here). First the imports only they use.
-import contextlib  # noqa: E402
 import csv  # noqa: E402
 import ctypes  # noqa: E402
-import errno  # noqa: E402
 import fcntl  # noqa: E402
 import io  # noqa: E402
 import json  # noqa: E402
 import re  # noqa: E402
-import shutil  # noqa: E402
 import signal  # noqa: E402
-import threading  # noqa: E402
 import time  # noqa: E402
 import typing  # noqa: E402
 import zipfile  # noqa: E402
@@ -854,6 +849,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
             refuse(f"--resume {args.resume}: no config.json there that a run of algos/ wrote (a JSON object with the keys "
                    f"{', '.join(RUN_KEYS)}), so it is not a run directory")
         made_by = config.pop("algo")
+        for retired in RETIRED_FLAGS:
+            config.pop(retired, None)
         if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
             refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
                    f"with python algos/{made_by}.py --resume {args.resume}")
@@ -865,7 +862,7 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         passed = {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in named}
         # config.json parsed as the flags it records, so that tyro checks every value's type (a hand edit included);
         # a flag not passed keeps the run's value (its --threads too: another thread count is not bitwise)
-        saved = parse_flags(config_flags(config), preset(config.get("env", env)), f"--resume {args.resume}: config.json: ")
+        saved = parse_flags(config_flags(config), preset(config.get("env", env)), f"--resume {args.resume}: its config.json")
         resumed = dataclasses.replace(saved, **{k: getattr(args, k) for k in RESUME_FLAGS & passed})  # --resume too
         changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
         if changed:
@@ -890,20 +887,14 @@ def config_flags(config: dict) -> list[str]:
 
 
 def parse_flags(argv: list[str], default: Args, where: str = "") -> Args:
-    """tyro's parse over the task's preset; a flag it cannot parse is refused in one line (tyro draws a box of up to
-    11), with its first suggestion for a mistyped name; where: what was parsed, when not the command line."""
-    said = io.StringIO()
+    """tyro's parse over the task's preset: a flag it cannot parse gets tyro's own message (its "Perhaps you meant"
+    included) and exit status 2; where: what was parsed, said below that message, when it is not the command line."""
     try:
-        with contextlib.redirect_stderr(said):
-            return tyro.cli(Args, default=default, args=argv, description=__doc__)
+        return tyro.cli(Args, default=default, args=argv, description=__doc__)
     except SystemExit as parse_error:
-        if parse_error.code in (0, None):  # --help: its text went to stdout
-            raise
-        lines = [line.strip(" │╭╮╰╯") for line in said.getvalue().splitlines()][1:]  # below the box's title
-        parts = " ".join(lines).split("─" * 8)  # the box's sections: the message, the flag's help, ...
-        message = " ".join(parts[0].split()) or "the flags cannot be parsed"
-        guess = next((part.split(":", 1)[1].split()[0] for part in parts if "Perhaps you meant:" in part), "")
-        refuse(f"{where}{message}{f'; perhaps you meant {guess}' if guess else ''} (--help lists every flag)")
+        if where and parse_error.code not in (0, None):
+            print(f"error: {where} (tyro's message above)", file=sys.stderr)
+        raise
 
 
 def absolute_paths(args: Args) -> Args:
@@ -990,9 +981,9 @@ class NonFiniteLoss(RuntimeError):
 
 
 def write_atomic(content: bytes | str | dict, path: Path) -> None:
-    """Written to a temporary file renamed over path: a kill leaves the last complete file, a full disk nothing
-    partial and one line saying so. A dict is torch.save-d through memory first, so that a full disk is the OS's own
-    error (torch's zip writer reports it as an offset mismatch)."""
+    """Written to a temporary file renamed over path: a kill or a full disk ("No space left on device") leaves the
+    last complete file and nothing partial. A dict is torch.save-d through memory first, so that a full disk is the
+    OS's own error (torch's zip writer reports it as an offset mismatch)."""
     if isinstance(content, dict):
         buffer = io.BytesIO()
         torch.save(content, buffer)
@@ -1002,23 +993,8 @@ def write_atomic(content: bytes | str | dict, path: Path) -> None:
         with open(tmp, "wb" if isinstance(content, bytes) else "w") as f:
             f.write(content)
         os.replace(tmp, path)
-    except OSError as e:
+    finally:
         tmp.unlink(missing_ok=True)
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):  # a full disk (or quota) in one line; any other error goes on up
-            refuse(f"no space left on the device of {path.parent} (writing {path.name}); free some, then continue "
-                   f"with --resume {path.parent}")
-        raise
-
-
-def check_free_space(run_dir: Path) -> None:
-    """Before a disk fills mid-write (TensorBoard's writer thread would fail with tracebacks): at least twice the
-    run's checkpoint.pt, and 16 MiB, free."""
-    checkpoint = run_dir / "checkpoint.pt"
-    needed = 2 * (checkpoint.stat().st_size if checkpoint.exists() else 0) + 16 * 2**20
-    free = shutil.disk_usage(run_dir).free
-    if free < needed:
-        refuse(f"only {free / 2**20:.1f} MiB left on the device of {run_dir} (this run needs {needed / 2**20:.0f} MiB "
-               f"to checkpoint safely); free some, then continue with --resume {run_dir}")
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
@@ -1030,11 +1006,8 @@ def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
 
 
 LOCK_FILE = "run.lock"  # flock-ed by the process writing the run directory, for as long as it lives
-# The names a run writes, and --overwrite removes: nothing else (write_atomic's temporary files included)
-RUN_FILE = re.compile(r"(config\.json|evals\.csv|diagnostics\.csv|(checkpoint|final|offline(_\d+)?)\.(pt|tmp)"
-                      r"|(config|evals|diagnostics)\.tmp|events\.out\.tfevents\.[\w.-]+)")
-SNAPSHOT_FILE = re.compile(r"step_\d+\.(pt|tmp)")  # in diagnostics/
-RUN_KEYS = ("algo", "env", "seed", "run_dir", "resume", "overwrite", "device", "threads")  # in every run's config.json
+RUN_KEYS = ("algo", "env", "seed", "run_dir", "resume", "device", "threads")  # in every run's config.json
+RETIRED_FLAGS = ("overwrite",)  # in the config.json of runs of earlier versions, ignored on --resume
 ALGO_FILES = ("cql", "anchor", "calql", "wsrl", "porl", "iql", "sac")
 HELD_LOCKS: dict[Path, object] = {}  # run directory -> its open lock file, held by this process
 
@@ -1051,53 +1024,26 @@ def run_config(run_dir: Path) -> dict | None:
 
 
 def check_run_dir(args: Args) -> Path:
-    """The run directory (--resume, --run-dir, or a new one under runs/), checked before anything loads: a place that
-    cannot be written, or a --run-dir that already holds files (another run's, or the user's own), is refused in one
-    line; --resume continues a run there, --overwrite replaces a run's files."""
+    """The run directory (--resume, --run-dir, or a new one under runs/), checked before anything loads: a --run-dir
+    that already holds files (another run's, or the user's own) is refused in one line; --resume continues a run
+    there. A run never deletes anything: to start one again, remove its folder (rm -r)."""
     default = f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}-{os.getpid()}"  # two in one second differ
     run_dir = Path(args.resume or args.run_dir or default)
     if any(len(part.encode()) > 255 for part in run_dir.parts):
         refuse(f"--run-dir {str(run_dir)[:60]}...: holds a name of over 255 bytes, which no file system takes")
-    flag = "--resume" if args.resume else "--run-dir"
-    existing = run_dir
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        refuse(f"{flag} {run_dir}: {existing} is a file, so no folder can be made there; pass another {flag}")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        refuse(f"{flag} {run_dir}: {existing} is not writable by this user; pass a --run-dir that is")
-    if existing == run_dir:
+    if run_dir.is_dir():
         lock_run_dir(run_dir, hold=False)  # another process writing there is refused now, not after the data load
-    held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if existing == run_dir else []
+    held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if run_dir.is_dir() else []
     if held and not args.resume:
-        check_replaceable(run_dir, args.overwrite)
+        refuse(f"--run-dir {run_dir} holds files already ({', '.join(held[:3])}{' ...' if len(held) > 3 else ''}): "
+               f"continue its run with --resume {run_dir}, or pass a fresh --run-dir (a run never deletes anything: "
+               "rm -r it to start again)")
     if args.resume and "checkpoint.pt" not in held and {"final.pt", "offline.pt"} & set(held):
         # a finished run whose checkpoint.pt was deleted (it holds the online buffer) is not trained again over its files
         refuse(f"--resume {run_dir}: no checkpoint.pt to continue from, but the run's results are there "
                f"({', '.join(sorted({'final.pt', 'offline.pt'} & set(held)))}): --resume never starts a run again over "
                "them; to train it again, remove the folder (rm -r) and start it anew")
     return run_dir
-
-
-def check_replaceable(run_dir: Path, overwrite: bool) -> None:
-    """A --run-dir that holds files: refused unless they are all a run's and --overwrite says to replace them
-    (others: what no run writes, the user's own files, which --overwrite must not touch)."""
-    def written_by_a_run(path: Path) -> bool:
-        if path.name == "diagnostics" and path.is_dir() and not path.is_symlink():
-            return all(p.is_file() and SNAPSHOT_FILE.fullmatch(p.name) for p in path.iterdir())
-        return path.is_file() and not path.is_symlink() and RUN_FILE.fullmatch(path.name) is not None
-
-    others = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE and not written_by_a_run(p))
-    shown = f"{', '.join(others[:3])}{' ...' if len(others) > 3 else ''}"
-    if run_config(run_dir) is None:
-        shown = shown or "its config.json is not one a run wrote"
-        refuse(f"--run-dir {run_dir} holds files that are not a run's ({shown}): pass a fresh --run-dir")
-    if others:
-        refuse(f"--run-dir {run_dir} holds a run and files that are not a run's ({shown}), which --overwrite would not "
-               "remove: move them, or pass a fresh --run-dir")
-    if not overwrite:
-        refuse(f"--run-dir {run_dir} holds a run already: continue it with --resume {run_dir}, or pass a fresh "
-               "--run-dir (--overwrite replaces its files)")
 
 
 def lock_run_dir(run_dir: Path, hold: bool = True) -> None:
@@ -1107,7 +1053,10 @@ def lock_run_dir(run_dir: Path, hold: bool = True) -> None:
     key = run_dir.resolve()
     if key in HELD_LOCKS or not (hold or (run_dir / LOCK_FILE).exists()):  # held here already; nothing to peek at
         return
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # read-only, under a file, ...: the OS says which
+        refuse(f"the run directory {run_dir} cannot be made: {e.strerror or e}")
     lock = open(run_dir / LOCK_FILE, "a+")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -1128,20 +1077,11 @@ def lock_run_dir(run_dir: Path, hold: bool = True) -> None:
 
 
 def start_fresh(args: Args, run_dir: Path) -> None:
-    """A new run's directory, under its lock: nothing of another run's there (one started since check_run_dir
-    looked is refused; --overwrite removes a run's files), then its config.json."""
-    held = sorted(p for p in run_dir.iterdir() if p.name != LOCK_FILE)
-    if held and not args.overwrite:
-        refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0].name}); pass a fresh --run-dir")
+    """A new run's directory, under its lock: empty (one started since check_run_dir looked is refused; a run never
+    deletes anything), then its config.json."""
+    held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE)
     if held:
-        check_replaceable(run_dir, overwrite=True)  # again, under the lock
-    for path in held:
-        if path.is_dir():
-            for snapshot in path.iterdir():
-                snapshot.unlink()
-            path.rmdir()
-        else:
-            path.unlink()
+        refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
     write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
 
 
@@ -1253,7 +1193,7 @@ def check_architecture(checkpoint: dict, path: Path | str, expected: dict, flag:
 def run_identity(args: Args) -> dict:
     """The settings that make a run this one (not what --resume may change, nor the folder's path), as JSON holds
     them: checkpoint.pt records them, so that a checkpoint copied in from another run is refused."""
-    skip = RESUME_FLAGS | {"run_dir", "overwrite"}
+    skip = RESUME_FLAGS | {"run_dir", *RETIRED_FLAGS}
     return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in skip}))
 
 
@@ -1359,9 +1299,8 @@ class Run:
         self.loss_names, self.since = [], (self.state["phase"], self.state["step"])  # where flags were last read
         self.received: int | None = None  # the signal to stop at
         self.handlers = {}  # the handlers before the run's, put back at its end
-        if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
-            for signum in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
-                self.handlers[signum] = signal.signal(signum, self.stop_requested)
+        for signum in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+            self.handlers[signum] = signal.signal(signum, self.stop_requested)
 
     def stop_requested(self, signum: int, frame) -> None:
         """A signal to stop, acted on at the next safe point; a second Ctrl-C stops at once, with no checkpoint."""
@@ -1566,24 +1505,20 @@ def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch
 
 class Logger:
     """TensorBoard (and W&B with --track), evals.csv and a progress line with throughput and ETA: every --log-every
-    steps, and in between on stdout alone when those are far apart in seconds (the first line at most 15 s after the
-    start, then one at least every 30 s), so that a slow run is told from a hung one."""
+    steps, and in between on stdout alone when those are far apart in seconds (one at least every 30 s), so that a
+    slow run is told from a hung one."""
 
-    FIRST_LINE_S, LINE_EVERY_S = 15.0, 30.0
+    LINE_EVERY_S = 30.0
 
     def __init__(self, args: Args, run_dir: Path, state: dict):
         from torch.utils.tensorboard import SummaryWriter
 
         self.wandb = None
         if args.track:  # before the writer, so that W&B mirrors every TensorBoard scalar (sync_tensorboard)
-            try:
-                import wandb
-            except ImportError:
-                refuse("--track needs Weights & Biases: pip install wandb")
+            import wandb  # pip install wandb
             self.wandb = wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args),
                                     dir=str(run_dir), resume="allow", id=run_dir.name, sync_tensorboard=True)
         self.run_dir = run_dir
-        check_free_space(run_dir)
         self.writer = SummaryWriter(str(run_dir))
         if not args.resume:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
@@ -1592,9 +1527,8 @@ class Logger:
         self.eval_fields = ["phase", "step", "success_rate", "return", *fresh, "wall_time", "train_time"]
         self.eval_rows = state["eval_rows"]
         write_csv(run_dir / "evals.csv", self.eval_fields, self.eval_rows)
-        self.last_success = float("nan")
         self.clock = self.log_clock = self.started = time.time()  # of the last line, and of the last --log-every one
-        self.line_counts, self.lines = (0, 0), 0  # (updates, env steps) since the --log-every line at the last line
+        self.line_counts = (0, 0)  # (updates, env steps) since the --log-every line, at the last line
         self.trained_before = state.get("train_time", 0.0)  # by the processes before this one (--resume)
         self.env_step_cost: float | None = None  # seconds per env step (evaluations included), measured
         self.update_cost: float | None = None  # seconds per gradient step, measured
@@ -1619,15 +1553,14 @@ class Logger:
         write_csv(self.run_dir / "evals.csv", self.eval_fields, self.eval_rows)
         prefix = "offline" if phase == "offline" else "eval"
         self.scalars({f"{prefix}/{k}": v for k, v in played.items()}, step)
-        self.last_success = success if not math.isnan(success) else fresh_success
         fresh = f"  fresh starts: success {fresh_success:.2f}  return {fresh_return:.1f}" if "fresh_return" in played else ""
         fixed = f" success {success:.2f}  return {ret:.1f}" if "return" in played else ""
         print(f"[{phase} {step}] eval{fixed}{fresh}", flush=True)
 
     def tick(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int) -> None:
         """Between --log-every lines (the same arguments): the progress line, on stdout only, once LINE_EVERY_S have
-        passed since the last line (FIRST_LINE_S before the first)."""
-        if time.time() - self.clock >= (self.LINE_EVERY_S if self.lines else self.FIRST_LINE_S):
+        passed since the last line."""
+        if time.time() - self.clock >= self.LINE_EVERY_S:
             self.progress(phase, step, total, updates, env_steps, updates_left, logged=False)
 
     def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int,
@@ -1645,20 +1578,18 @@ class Logger:
         elif new_updates:
             self.update_cost = max(elapsed - new_env_steps * (self.env_step_cost or 0.0), 0.0) / new_updates
         if logged:
-            check_free_space(self.run_dir)
             since_log = max(now - self.log_clock, 1e-9)
             self.scalars({"charts/updates_per_s": updates / since_log, "charts/env_steps_per_s": env_steps / since_log},
                          step)
             self.log_clock = now
-        self.clock, self.line_counts, self.lines = now, (0, 0) if logged else (updates, env_steps), self.lines + 1
+        self.clock, self.line_counts = now, (0, 0) if logged else (updates, env_steps)
         updates_per_s, env_steps_per_s = new_updates / elapsed, new_env_steps / elapsed
         env_steps_left = total - step if phase == "online" else 0
         eta = None
         if not updates_left or self.update_cost is not None:
             eta = env_steps_left * (self.env_step_cost or 0.0) + updates_left * (self.update_cost or 0.0)
         eta_text = "? (no update timed yet)" if eta is None else f"{eta / 60:.1f} min"
-        success = "–" if math.isnan(self.last_success) else f"{self.last_success:.2f}"  # – before the first evaluation
-        print(f"[{phase} {step}/{total}] success {success}  {updates_per_s:.1f} updates/s  "
+        print(f"[{phase} {step}/{total}] {updates_per_s:.1f} updates/s  "
               f"{env_steps_per_s:.1f} env steps/s  ETA {eta_text}", flush=True)
         return eta
 

@@ -41,35 +41,24 @@ def snapshot(folder: Path) -> dict:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-# ---- 1. --overwrite removes only what a run wrote ----
-def test_overwrite_never_removes_a_users_files(tmp_path, no_dataset):
+# ---- 1. a run never deletes anything ----
+def test_a_folder_that_holds_files_is_never_written_into(pointmaze_data, tmp_path):
+    """The user's folder and a finished run's alike: a start there is refused in one line and nothing changes;
+    --overwrite no longer exists (rm -r the folder to start again)."""
     import cql
 
     mine = tmp_path / "mine"
     (mine / "diagnostics").mkdir(parents=True)
     (mine / "config.json").write_text(json.dumps({"env": "pointmaze-umaze", "lr": 3e-4}))  # the user's own settings
-    for name in ("evals.csv", "notes.tmp", "events.out.tfevents.1.host", "diagnostics/my_plot.png"):
-        (mine / name).write_text("the user's own")
-    before = snapshot(mine)
-    for overwrite in (False, True):
-        refused(lambda: cql.main(tiny_args(cql, tmp_path, "mine", overwrite=overwrite)), "holds files that are not a run's")
-    assert snapshot(mine) == before
-
-
-def test_overwrite_replaces_a_run_but_keeps_what_the_user_added(pointmaze_data, tmp_path):
-    import cql
-
-    run = cql.main(tiny_args(cql, tmp_path, "run", online_steps=0, diagnostics=True))
-    (run / "notes.txt").write_text("the user's own")
-    (run / "diagnostics").mkdir(exist_ok=True)
-    (run / "diagnostics" / "figure.png").write_text("the user's own")
-    before = snapshot(run)
-    refused(lambda: cql.main(tiny_args(cql, tmp_path, "run", overwrite=True)), "files that are not a run's (diagnostics, notes.txt)")
-    assert snapshot(run) == before
-    (run / "notes.txt").unlink()
-    shutil.rmtree(run / "diagnostics")
-    cql.main(tiny_args(cql, tmp_path, "run", seed=1, overwrite=True, online_steps=0))
-    assert json.loads((run / "config.json").read_text())["seed"] == 1
+    (mine / "diagnostics" / "my_plot.png").write_text("the user's own")
+    run = cql.main(tiny_args(cql, tmp_path, "run", online_steps=0))
+    for folder in (mine, run):
+        before = snapshot(folder)
+        refused(lambda: cql.main(tiny_args(cql, tmp_path, folder.name, seed=1)), f"--run-dir {folder} holds files "
+                f"already")
+        assert snapshot(folder) == before
+    with pytest.raises(SystemExit):
+        cql.resolve_args(["--run-dir", str(run), "--overwrite"])  # tyro: no such flag
 
 
 # ---- 2. --resume keeps every flag it is not given ----
@@ -304,17 +293,25 @@ def test_resume_never_restarts_a_run_over_its_results(pointmaze_data, tmp_path):
     assert (run / "evals.csv").read_text() == evals and (run / "final.pt").exists()
 
 
-@pytest.mark.parametrize("edit,says", [({"threads": "two"}, "config.json: Error parsing --threads"),
-                                       ({"seed": 0.5}, "config.json: Error parsing --seed"),
-                                       ({"eval_starts": "sideways"}, "config.json: invalid choice 'sideways' for argument '--eval-starts'"),
+@pytest.mark.parametrize("edit,says", [({"threads": "two"}, "Error parsing --threads"),
+                                       ({"seed": 0.5}, "Error parsing --seed"),
+                                       ({"eval_starts": "sideways"}, "invalid choice 'sideways' for argument '--eval-starts'"),
                                        ({"critic_hidden": 16}, "critic_hidden: checkpoint [16, 16], this run [16]"),
                                        ({"eval_episodes": 3}, "eval_episodes: checkpoint 1, config.json 3")])
-def test_a_hand_edited_config_is_refused_in_one_line(pretrained, edit, says):
+def test_a_hand_edited_config_is_refused(pretrained, edit, says, capsys):
+    """A wrong type gets tyro's own message, the file named below it; a value that parses but is not the run's is
+    refused in one line by the checkpoint that names its run."""
     import cql
 
     config = json.loads((pretrained / "config.json").read_text())
     (pretrained / "config.json").write_text(json.dumps({**config, **edit}))
-    refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])), says)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refusal:
+        cql.main(cql.resolve_args(["--resume", str(pretrained)]))
+    err = capsys.readouterr().err
+    assert refusal.value.code == 2 and says in err + str(refusal.value), err
+    if "parsing" in says or "choice" in says:
+        assert err.strip().endswith(f"error: --resume {pretrained}: its config.json (tyro's message above)"), err
 
 
 def test_a_seed_numpy_cannot_take_and_an_overlong_name_are_refused(tmp_path, no_dataset):
@@ -496,15 +493,17 @@ def test_a_relative_dataset_and_checkpoint_are_stored_absolute(tmp_path, monkeyp
     assert cql.resolve_args(["--env", "door-binary", "--dataset", "D4RL/door/human-v2"]).dataset == "D4RL/door/human-v2"
 
 
-def test_messages_name_the_close_task_and_take_one_line(tmp_path, monkeypatch):
+def test_messages_name_the_close_task_and_take_one_line(tmp_path, monkeypatch, capsys):
     import cql
 
     monkeypatch.setattr(data, "_network_reachable", lambda *a, **k: False)
 
     message = refused(lambda: cql.resolve_args(["--env", "kitchen-mixd"]), "did you mean 'kitchen-mixed'?")
-    for argv, says in ((["--seed", "abc"], "Error parsing --seed: invalid literal"),  # tyro's boxes of 9-11 lines
-                       (["--sed", "1"], "Unrecognized options: --sed, 1; perhaps you meant --seed")):
-        refused(lambda: cql.resolve_args(argv), says)
+    for argv, says in ((["--seed", "abc"], "Error parsing --seed: invalid literal"),  # tyro's own boxes
+                       (["--sed", "1"], "Perhaps you meant:")):
+        with pytest.raises(SystemExit) as refusal:
+            cql.resolve_args(argv)
+        assert refusal.value.code == 2 and says in capsys.readouterr().err
     assert all(name in message for name in data.TASKS)
     with pytest.raises(data.DatasetError) as err:
         data.load_dataset("kitchen-mixed")  # not in the test's empty cache
@@ -521,7 +520,7 @@ def test_every_file_refuses_a_users_folder_and_keeps_resume_flags(algo, tmp_path
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "config.json").write_text("{}")
-    refused(lambda: module.main(tiny_args(module, tmp_path, "mine", overwrite=True)), "holds files that are not a run's")
+    refused(lambda: module.main(tiny_args(module, tmp_path, "mine")), "holds files already (config.json)")
     assert (mine / "config.json").read_text() == "{}"
     run = tmp_path / "run"
     run.mkdir()

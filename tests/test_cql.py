@@ -249,18 +249,8 @@ def test_eta_counts_the_updates_after_the_warmup(tmp_path, monkeypatch):
     logger.close(), offline.close()
 
 
-def test_progress_line_shows_a_dash_before_the_first_evaluation(tmp_path, capsys):
-    logger = cql.Logger(tiny_args(tmp_path), tmp_path, {"eval_rows": []})
-    logger.progress("offline", 10, 100, 10, 0, 90)
-    assert "success –  " in capsys.readouterr().out
-    logger.eval("offline", 10, 0.5, 1.0)
-    logger.progress("offline", 20, 100, 10, 0, 80)
-    assert "success 0.50  " in capsys.readouterr().out
-    logger.close()
-
-
-def test_a_progress_line_comes_within_15_s_then_every_30_s(tmp_path, monkeypatch, capsys):
-    """A slow run (an update every 2 s, --log-every far off): lines on stdout at 16 s, then 30 s apart, with the
+def test_a_progress_line_comes_every_30_s(tmp_path, monkeypatch, capsys):
+    """A slow run (an update every 2 s, --log-every far off): lines on stdout 30 s apart, with the
     step, the rate since the last line and the ETA; TensorBoard gets its scalars at the --log-every line only."""
     clock = [100.0]
     monkeypatch.setattr(cql.time, "time", lambda: clock[0])
@@ -277,8 +267,8 @@ def test_a_progress_line_comes_within_15_s_then_every_30_s(tmp_path, monkeypatch
         out = capsys.readouterr().out
         if out:
             lines[step] = out
-    assert list(lines) == [8, 23, 38, 53, 60]  # at 16 s, 46 s, 76 s, 106 s, then the --log-every line
-    assert "[offline 8/100]" in lines[8] and "0.5 updates/s" in lines[8] and "ETA 3.1 min" in lines[8]
+    assert list(lines) == [15, 30, 45, 60]  # at 30 s, 60 s, 90 s, then the --log-every line
+    assert "[offline 15/100]" in lines[15] and "0.5 updates/s" in lines[15] and "ETA 2.8 min" in lines[15]
     assert "0.5 updates/s" in lines[60] and "ETA 1.3 min" in lines[60]
     assert [step for step, _ in logged] == [60] and logged[0][1]["charts/updates_per_s"] == pytest.approx(0.5)
     logger.close()
@@ -289,7 +279,6 @@ def test_progress_lines_between_log_lines_change_no_number(pointmaze_data, tmp_p
 
     run = cql.main(tiny_args(tmp_path, "quiet"))
     quiet = capsys.readouterr().out
-    monkeypatch.setattr(cql.Logger, "FIRST_LINE_S", 0.0)
     monkeypatch.setattr(cql.Logger, "LINE_EVERY_S", 0.0)  # a line at every step
     chatty = cql.main(tiny_args(tmp_path, "chatty"))
     assert capsys.readouterr().out.count("updates/s") > quiet.count("updates/s") + 100

@@ -49,12 +49,9 @@ def test_a_run_directory_holds_one_run(pointmaze_data, tmp_path, algo, monkeypat
     first = agent_hash(str(run / "final.pt"))
     with pytest.raises(SystemExit) as again:  # the same command again, or another seed into the same directory
         module.main(tiny_args(module, tmp_path, "run", seed=1))
-    assert again.value.code == 2 and "holds a run already: continue it with --resume" in str(again.value)
+    assert again.value.code == 2 and f"holds files already (checkpoint.pt, config.json, evals.csv ...): continue its " \
+        f"run with --resume {run}" in str(again.value)
     assert agent_hash(str(run / "final.pt")) == first and '"seed": 0' in (run / "config.json").read_text()
-
-    module.main(tiny_args(module, tmp_path, "run", seed=1, overwrite=True))  # on purpose: replaced, not mixed
-    assert '"seed": 1' in (run / "config.json").read_text() and agent_hash(str(run / "final.pt")) != first
-    assert len(list(run.glob("events.out.tfevents.*"))) == 1
 
     def load_dataset(*args, **kwargs):
         raise AssertionError("the dataset was loaded before the refusal")
@@ -68,22 +65,18 @@ def test_a_run_directory_holds_one_run(pointmaze_data, tmp_path, algo, monkeypat
         module.main(tiny_args(module, tmp_path, "mine"))
     assert theirs.value.code == 2 and (mine / "config.json").read_text() == "the user's own"
     (mine / "config.json").unlink()
-    with pytest.raises(SystemExit, match=r"holds files that are not a run's \(notes.txt\)"):
+    with pytest.raises(SystemExit, match=r"holds files already \(notes.txt\)"):
         module.main(tiny_args(module, tmp_path, "mine"))
-    (tmp_path / "a-file").write_text("")
-    with pytest.raises(SystemExit, match="a-file is a file, so no folder can be made there") as in_a_file:
-        module.main(dataclasses.replace(tiny_args(module, tmp_path), run_dir=str(tmp_path / "a-file" / "run")))
-    assert in_a_file.value.code == 2
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only folder")
-def test_a_read_only_folder_is_refused_before_the_data_loads(tmp_path, no_dataset):
+def test_a_run_directory_that_cannot_be_made_is_one_line(pointmaze_data, tmp_path):
+    """Under a file (or read-only, or ...): the OS's reason in one line, and nothing written."""
     import cql
 
-    locked = tmp_path / "locked"
-    locked.mkdir(mode=0o555)
-    with pytest.raises(SystemExit, match="is not writable by this user"):
-        cql.main(dataclasses.replace(tiny_args(cql, tmp_path), run_dir=str(locked / "run")))
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(SystemExit, match="the run directory .*a-file/run cannot be made: Not a directory") as made:
+        cql.main(dataclasses.replace(tiny_args(cql, tmp_path), run_dir=str(tmp_path / "a-file" / "run")))
+    assert made.value.code == 2 and (tmp_path / "a-file").read_text() == ""
 
 
 def test_a_second_process_on_a_run_directory_is_refused(pointmaze_data, tmp_path):
@@ -94,7 +87,7 @@ def test_a_second_process_on_a_run_directory_is_refused(pointmaze_data, tmp_path
     run = cql.main(tiny_args(cql, tmp_path, "run", online_steps=0))
     env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "no-datasets")}  # a refusal after the load would say so
     one_line_refusal(run_cli(ALGOS / "cql.py", "--resume", run), f"is being written by another process (pid {os.getpid()})")
-    one_line_refusal(run_cli(ALGOS / "cql.py", "--run-dir", run, "--overwrite", env=env), "being written by another")
+    one_line_refusal(run_cli(ALGOS / "cql.py", "--run-dir", run, env=env), "being written by another")
     lock = cql.HELD_LOCKS.pop(run.resolve())
     lock.close()  # as when this process ends
     done = run_cli(ALGOS / "cql.py", "--resume", run)
@@ -114,8 +107,7 @@ def test_resume_takes_only_the_flags_it_can_honour(pointmaze_data, tmp_path, no_
     assert cql.resolve_args([*argv, "--online-steps", "400", "--threads", "1"]).online_steps == 400
     assert cql.resolve_args([*argv, "--seed", "0", "--env", "pointmaze-umaze"]).seed == 0  # the run's own values
     for flags, says in [(["--seed", "7"], "--seed 7 (the run's: 0) cannot apply"),
-                        (["--no-critic-layernorm"], "--critic-layernorm False (the run's: True)"),
-                        (["--overwrite"], "--overwrite True (the run's: False)")]:
+                        (["--no-critic-layernorm"], "--critic-layernorm False (the run's: True)")]:
         with pytest.raises(SystemExit, match=re.escape(f"continues a run with the settings of its config.json, so {says}")):
             cql.resolve_args([*argv, *flags])
     (run / "final.pt").write_text("")  # its results, with no checkpoint.pt to continue from: never trained again
@@ -188,12 +180,13 @@ def test_a_signal_to_the_process_group_reaches_the_run_not_its_evaluation_worker
     assert failed.returncode == 1 and failed.stderr.strip().endswith("RuntimeError: a run that fails"), failed.stderr
 
 
-def test_a_full_disk_is_one_line_and_leaves_nothing_partial(pointmaze_data, tmp_path, monkeypatch, capsys):
-    """Every file a run writes goes through a temporary file; here each such write stops half-way with ENOSPC, as on
-    a disk that fills."""
+def test_a_full_disk_leaves_the_last_complete_file(pointmaze_data, tmp_path, monkeypatch):
+    """Every file a run writes goes through a temporary file renamed over it; here, once checkpoint.pt exists, each
+    such write stops half-way with ENOSPC, as on a disk that fills: the OS's error stops the run, no partial file is
+    left, and the last checkpoint.pt is whole."""
     import cql
 
-    real_open = open
+    real_open, run = open, tmp_path / "run"
 
     class FillsUp:
         def __init__(self, path, mode):
@@ -211,28 +204,12 @@ def test_a_full_disk_is_one_line_and_leaves_nothing_partial(pointmaze_data, tmp_
             self.file.close()
 
     def open_on_full_disk(path, mode="r", *args, **kwargs):
-        return FillsUp(path, mode) if str(path).endswith(".tmp") else real_open(path, mode, *args, **kwargs)
+        full = str(path).endswith(".tmp") and (run / "checkpoint.pt").exists()
+        return FillsUp(path, mode) if full else real_open(path, mode, *args, **kwargs)
 
     monkeypatch.setattr(cql, "open", open_on_full_disk, raising=False)
-    with pytest.raises(SystemExit) as full:
+    with pytest.raises(OSError, match="No space left on device"):
         cql.main(tiny_args(cql, tmp_path, "run"))
-    err = capsys.readouterr().err.strip()
-    assert full.value.code == 2 and len(err.splitlines()) == 1, err
-    assert err == (f"error: no space left on the device of {tmp_path / 'run'} (writing config.json); free some, then "
-                   f"continue with --resume {tmp_path / 'run'}"), err
-    assert not list((tmp_path / "run").glob("*.tmp"))
-
-
-def test_a_nearly_full_disk_stops_the_run_before_a_write_fails(pointmaze_data, tmp_path, monkeypatch, capsys):
-    import shutil
-
-    import cql
-
-    usage = shutil.disk_usage(tmp_path)
-    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage._replace(free=10 * 2**20))
-    with pytest.raises(SystemExit) as full:
-        cql.main(tiny_args(cql, tmp_path, "run"))
-    err = capsys.readouterr().err.strip()
-    assert full.value.code == 2 and len(err.splitlines()) == 1, err
-    assert err.startswith(f"error: only 10.0 MiB left on the device of {tmp_path / 'run'} (this run needs 16 MiB"), err
-    assert not list((tmp_path / "run").glob("events.out.tfevents.*"))
+    monkeypatch.undo()
+    assert not list(run.glob("*.tmp"))
+    assert cql.read_checkpoint(run / "checkpoint.pt", "--resume")["state"]["phase"] == "offline"
