@@ -113,8 +113,8 @@ class Args:
     """offline gradient steps between kept offline checkpoints offline_{step}.pt, each loadable with
     --load-offline: fine-tuning from policies of different quality (thesis Fig. 5.6); 0: offline.pt only"""
     diagnostics: bool = False
-    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every
-    --log-every steps to diagnostics.csv; keep actor and critic snapshots for SQOR / SQOG (plots/)"""
+    """online: log the Q-update volatility every --log-every steps to diagnostics.csv; keep actor and critic
+    snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift (Eq. 3.5's KL)"""
     snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots diagnostics/step_t.pt
     snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the 30K)
     offline_ratio: Unit = 0.0  # share of offline transitions in online batches (0: no offline replay)
@@ -450,20 +450,6 @@ def kl_weight_schedule(step: int, args: Args) -> float:
     return args.beta0 if args.kl_schedule == "constant" else args.beta0 * max(1.0 - step / args.t_kl, 0.0)
 
 
-def critic_shift_kl(critic: CriticEnsemble, offline_critic: CriticEnsemble, obs: torch.Tensor,
-                    actions: torch.Tensor, fixed_actions: torch.Tensor) -> torch.Tensor:
-    """E_s KL(softmax_a Q_off(s, .) || softmax_a Q(s, .)) (thesis Eq. 3.5), gradients into Q only: the softmax
-    over each state's data action and the K fixed actions, of the ensemble means of Q and Q_off. obs [B, o],
-    actions [B, A], fixed_actions [K, A]."""
-    batch_size, (k, act_dim) = obs.shape[0], fixed_actions.shape
-    # candidates: [B, K+1, A]
-    candidates = torch.cat([actions.unsqueeze(1), fixed_actions.expand(batch_size, k, act_dim)], 1)
-    with torch.no_grad():
-        log_p = F.log_softmax(offline_critic.forward_actions(obs, candidates).mean(0), -1)  # [B, K+1]
-    log_q = F.log_softmax(critic.forward_actions(obs, candidates).mean(0), -1)
-    return (log_p.exp() * (log_p - log_q)).sum(-1).mean()
-
-
 def optimizer_step(loss: torch.Tensor, optimizers: list[torch.optim.Optimizer],
                    idle: tuple[torch.optim.Optimizer, ...] = ()) -> None:
     """loss's gradients through optimizers; the idle ones step on zero gradients, as every optimizer of WSRL's
@@ -506,6 +492,14 @@ def update_step(agent: IQLAgent, batch: dict[str, torch.Tensor], args: Args,
     return {"losses/value": v_loss.detach(), "losses/critic_td": critic_loss.detach(),
             "losses/actor": policy_loss.detach(), "losses/q_data": q_target_mean,
             "charts/awr_weight": weights.mean(), "anchor/kl": kl.detach(), "anchor/beta": kl_weight.detach(),}
+
+
+def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
+    """The online phase's learning rates (--online-actor-lr / --online-critic-lr), also over a loaded
+    checkpoint's (thesis Fig. 3.3)."""
+    for optimizer, lr in ((agent.actor_optimizer, actor_lr), (agent.critic_optimizer, critic_lr)):
+        for group in optimizer.param_groups:
+            group["lr"] = lr
 
 
 # ---- replay and evaluation ----
@@ -654,11 +648,8 @@ def main(args: Args) -> Path:
     set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
     for group in agent.value_optimizer.param_groups:  # V learns at the critic's rate
         group["lr"] = args.online_critic_lr or args.critic_lr
-    diagnostics = None  # IQL has no critic-shift penalty; the diagnostics measure its Q ensemble
-    if args.diagnostics:  # with 10 fixed actions, cql.py's default --critic-shift-actions
-        offline_critic = frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device)
-        diagnostics = CriticDiagnostics(args, run_dir, state, offline_critic,
-                                        fixed_shift_actions(10, act_dim, args.seed, device), device)
+    # IQL has no critic-shift penalty; the diagnostics measure its Q ensemble
+    diagnostics = CriticDiagnostics(args, run_dir, state, device) if args.diagnostics else None
 
     obs = env.reset(seed=episode_seed(args, state["episode"]))
     next_action = None
@@ -1307,7 +1298,7 @@ class Run:
         if step % args.log_every == 0 or (phase == "offline" and step == total):
             self.check_finite(phase, step)
             if self.updates:
-                extra = diagnostics.log(self.agent, step) if diagnostics else {}
+                extra = diagnostics.log(step) if diagnostics else {}
                 self.logger.scalars({**self.losses, **extra}, step)
             self.logger.progress(phase, step, total, self.updates, env_steps, updates_left)
             self.last_log, self.updates = step, 0
@@ -1352,47 +1343,24 @@ class Run:
         self.handlers = {}
 
 
-def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
-    """The online phase's learning rates (--online-actor-lr / --online-critic-lr), also over a loaded checkpoint's."""
-    for optimizer, lr in ((agent.actor_optimizer, actor_lr), (agent.critic_optimizer, critic_lr)):
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-
-
-def frozen_critic(agent: Agent, offline_path: Path, device: torch.device) -> CriticEnsemble:
-    """The offline critic Q_off, frozen: a copy (no RNG draw, as for pi_off) loaded from the offline checkpoint."""
-    critic = copy.deepcopy(agent.critic).requires_grad_(False)
-    critic.load_state_dict(torch.load(offline_path, map_location=device, weights_only=True)["agent"]["critic"])
-    return critic
-
-
-def fixed_shift_actions(num_actions: int, act_dim: int, seed: int, device: torch.device) -> torch.Tensor:
-    """The uniform actions of the critic-shift softmax, drawn once by a generator of their own from the seed,
-    so that neither the penalty nor the diagnostic moves the training random stream: [K, A]."""
-    generator = torch.Generator().manual_seed(seed)
-    return (torch.rand(num_actions, act_dim, generator=generator) * 2 - 1).to(device)
-
-
 class CriticDiagnostics:
-    """--diagnostics (thesis §3.3), online: Q-update volatility and the critic shift, every --log-every steps in
-    TensorBoard and diagnostics.csv, and actor + critic snapshots for SQOR / SQOG (plots/diagnostics.py).
+    """--diagnostics (thesis §3.3), online: what only the loop can see, the Q-update volatility (Q on an update's own
+    batch before and after its critic step(s)), every --log-every steps in TensorBoard and diagnostics.csv; and actor
+    + critic snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift afterwards.
 
     Volatility_t = sqrt(m_t / (1 - beta^t)), m_t = beta m_(t-1) + (1 - beta) mean_batch (Q_(t+1) - Q_t)^2 with
-    beta 0.9, Q the ensemble mean on the update's own batch before and after its critic step(s). No random
-    draws and no host sync per update: a run's numbers are the same with and without it.
+    beta 0.9, Q the ensemble mean. No random draws and no host sync per update: a run's numbers are the same with
+    and without it.
     """
 
     BETA = 0.9
 
-    def __init__(self, args: Args, run_dir: Path, state: dict, offline_critic: CriticEnsemble | None,
-                 fixed_actions: torch.Tensor | None, device: torch.device):
+    def __init__(self, args: Args, run_dir: Path, state: dict, device: torch.device):
         self.args, self.run_dir, self.state = args, run_dir, state
-        self.offline_critic, self.fixed_actions = offline_critic, fixed_actions
         state.setdefault("volatility_ema", torch.zeros(()))  # kept in the run's state, so that it resumes
         state.setdefault("volatility_updates", 0)
         state.setdefault("diagnostics_rows", [])  # rewritten whole, as evals.csv: a resume repeats no row
         state["volatility_ema"] = state["volatility_ema"].to(device)
-        self.batch: dict[str, torch.Tensor] | None = None
 
     @torch.no_grad()
     def before(self, agent: Agent, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -1403,23 +1371,16 @@ class CriticDiagnostics:
         change = (agent.critic(batch["obs"], batch["actions"]).mean(0) - q_before).pow(2).mean()
         self.state["volatility_ema"].mul_(self.BETA).add_((1 - self.BETA) * change)
         self.state["volatility_updates"] += 1
-        self.batch = batch
 
-    @torch.no_grad()
-    def log(self, agent: Agent, step: int) -> dict[str, float]:
-        """The diagnostics now, as a row of diagnostics.csv and as scalars for the logger (none before an update)."""
-        if self.batch is None:
+    def log(self, step: int) -> dict[str, float]:
+        """The volatility now, as a row of diagnostics.csv and as a scalar for the logger (none before an update)."""
+        updates, rows = self.state["volatility_updates"], self.state["diagnostics_rows"]
+        if not updates:
             return {}
-        updates = self.state["volatility_updates"]
-        values = {"diagnostics/q_volatility": (self.state["volatility_ema"] / (1 - self.BETA ** updates)).sqrt()}
-        if self.offline_critic is not None:
-            values["diagnostics/critic_shift"] = critic_shift_kl(agent.critic, self.offline_critic, self.batch["obs"],
-                                                                 self.batch["actions"], self.fixed_actions)
-        values = {k: float(v) for k, v in values.items()}
-        self.state["diagnostics_rows"].append({"step": step, **{k.split("/")[1]: v for k, v in values.items()}})
-        write_csv(self.run_dir / "diagnostics.csv", list(self.state["diagnostics_rows"][-1]),
-                  self.state["diagnostics_rows"])
-        return values
+        volatility = float((self.state["volatility_ema"] / (1 - self.BETA ** updates)).sqrt())
+        rows.append({"step": step, "q_volatility": volatility})
+        write_csv(self.run_dir / "diagnostics.csv", list(dict.fromkeys(k for row in rows for k in row)), rows)
+        return {"diagnostics/q_volatility": volatility}
 
     def snapshot(self, agent: Agent, step: int) -> None:
         """Actor and critic at online step t (Q_t, pi_t of SQOR / SQOG), on the --snapshot-every schedule."""

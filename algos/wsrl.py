@@ -117,8 +117,8 @@ class Args:
     """offline gradient steps between kept offline checkpoints offline_{step}.pt, each loadable with
     --load-offline: fine-tuning from policies of different quality (thesis Fig. 5.6); 0: offline.pt only"""
     diagnostics: bool = False
-    """online: log the critic shift (Eq. 3.5's KL to the offline critic) and Q-update volatility every
-    --log-every steps to diagnostics.csv; keep actor and critic snapshots for SQOR / SQOG (plots/)"""
+    """online: log the Q-update volatility every --log-every steps to diagnostics.csv; keep actor and critic
+    snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift (Eq. 3.5's KL)"""
     snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots diagnostics/step_t.pt
     snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the 30K)
     # CQL SPECIFIC
@@ -560,6 +560,30 @@ def online_settings(args: Args) -> Args:
     entropy estimate take --online-max-target-backup in place of the Cal-QL pretraining's --max-target-backup.
     """
     return dataclasses.replace(args, max_target_backup=args.online_max_target_backup)
+
+
+def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
+    """The online phase's learning rates (--online-actor-lr / --online-critic-lr), also over a loaded
+    checkpoint's (thesis Fig. 3.3)."""
+    for optimizer, lr in ((agent.actor_optimizer, actor_lr), (agent.critic_optimizer, critic_lr)):
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+
+
+def frozen_critic(agent: Agent, offline_path: Path, device: torch.device) -> CriticEnsemble:
+    """The offline critic Q_off of Eq. 3.5, frozen: a copy (no RNG draw, as for pi_off) loaded from the
+    offline checkpoint."""
+    critic = copy.deepcopy(agent.critic).requires_grad_(False)
+    offline = torch.load(offline_path, map_location=device, weights_only=True)
+    critic.load_state_dict(offline["agent"]["critic"])
+    return critic
+
+
+def fixed_shift_actions(num_actions: int, act_dim: int, seed: int, device: torch.device) -> torch.Tensor:
+    """The uniform actions of the critic-shift softmax, drawn once by a generator of their own from the seed,
+    so that neither the penalty nor the diagnostic moves the training random stream: [K, A]."""
+    generator = torch.Generator().manual_seed(seed)
+    return (torch.rand(num_actions, act_dim, generator=generator) * 2 - 1).to(device)
 
 
 # ---- replay and evaluation ----
@@ -1358,7 +1382,7 @@ class Run:
         if step % args.log_every == 0 or (phase == "offline" and step == total):
             self.check_finite(phase, step)
             if self.updates:
-                extra = diagnostics.log(self.agent, step) if diagnostics else {}
+                extra = diagnostics.log(step) if diagnostics else {}
                 self.logger.scalars({**self.losses, **extra}, step)
             self.logger.progress(phase, step, total, self.updates, env_steps, updates_left)
             self.last_log, self.updates = step, 0
@@ -1403,47 +1427,24 @@ class Run:
         self.handlers = {}
 
 
-def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
-    """The online phase's learning rates (--online-actor-lr / --online-critic-lr), also over a loaded checkpoint's."""
-    for optimizer, lr in ((agent.actor_optimizer, actor_lr), (agent.critic_optimizer, critic_lr)):
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-
-
-def frozen_critic(agent: Agent, offline_path: Path, device: torch.device) -> CriticEnsemble:
-    """The offline critic Q_off, frozen: a copy (no RNG draw, as for pi_off) loaded from the offline checkpoint."""
-    critic = copy.deepcopy(agent.critic).requires_grad_(False)
-    critic.load_state_dict(torch.load(offline_path, map_location=device, weights_only=True)["agent"]["critic"])
-    return critic
-
-
-def fixed_shift_actions(num_actions: int, act_dim: int, seed: int, device: torch.device) -> torch.Tensor:
-    """The uniform actions of the critic-shift softmax, drawn once by a generator of their own from the seed,
-    so that neither the penalty nor the diagnostic moves the training random stream: [K, A]."""
-    generator = torch.Generator().manual_seed(seed)
-    return (torch.rand(num_actions, act_dim, generator=generator) * 2 - 1).to(device)
-
-
 class CriticDiagnostics:
-    """--diagnostics (thesis §3.3), online: Q-update volatility and the critic shift, every --log-every steps in
-    TensorBoard and diagnostics.csv, and actor + critic snapshots for SQOR / SQOG (plots/diagnostics.py).
+    """--diagnostics (thesis §3.3), online: what only the loop can see, the Q-update volatility (Q on an update's own
+    batch before and after its critic step(s)), every --log-every steps in TensorBoard and diagnostics.csv; and actor
+    + critic snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift afterwards.
 
     Volatility_t = sqrt(m_t / (1 - beta^t)), m_t = beta m_(t-1) + (1 - beta) mean_batch (Q_(t+1) - Q_t)^2 with
-    beta 0.9, Q the ensemble mean on the update's own batch before and after its critic step(s). No random
-    draws and no host sync per update: a run's numbers are the same with and without it.
+    beta 0.9, Q the ensemble mean. No random draws and no host sync per update: a run's numbers are the same with
+    and without it.
     """
 
     BETA = 0.9
 
-    def __init__(self, args: Args, run_dir: Path, state: dict, offline_critic: CriticEnsemble | None,
-                 fixed_actions: torch.Tensor | None, device: torch.device):
+    def __init__(self, args: Args, run_dir: Path, state: dict, device: torch.device):
         self.args, self.run_dir, self.state = args, run_dir, state
-        self.offline_critic, self.fixed_actions = offline_critic, fixed_actions
         state.setdefault("volatility_ema", torch.zeros(()))  # kept in the run's state, so that it resumes
         state.setdefault("volatility_updates", 0)
         state.setdefault("diagnostics_rows", [])  # rewritten whole, as evals.csv: a resume repeats no row
         state["volatility_ema"] = state["volatility_ema"].to(device)
-        self.batch: dict[str, torch.Tensor] | None = None
 
     @torch.no_grad()
     def before(self, agent: Agent, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -1454,23 +1455,16 @@ class CriticDiagnostics:
         change = (agent.critic(batch["obs"], batch["actions"]).mean(0) - q_before).pow(2).mean()
         self.state["volatility_ema"].mul_(self.BETA).add_((1 - self.BETA) * change)
         self.state["volatility_updates"] += 1
-        self.batch = batch
 
-    @torch.no_grad()
-    def log(self, agent: Agent, step: int) -> dict[str, float]:
-        """The diagnostics now, as a row of diagnostics.csv and as scalars for the logger (none before an update)."""
-        if self.batch is None:
+    def log(self, step: int) -> dict[str, float]:
+        """The volatility now, as a row of diagnostics.csv and as a scalar for the logger (none before an update)."""
+        updates, rows = self.state["volatility_updates"], self.state["diagnostics_rows"]
+        if not updates:
             return {}
-        updates = self.state["volatility_updates"]
-        values = {"diagnostics/q_volatility": (self.state["volatility_ema"] / (1 - self.BETA ** updates)).sqrt()}
-        if self.offline_critic is not None:
-            values["diagnostics/critic_shift"] = critic_shift_kl(agent.critic, self.offline_critic, self.batch["obs"],
-                                                                 self.batch["actions"], self.fixed_actions)
-        values = {k: float(v) for k, v in values.items()}
-        self.state["diagnostics_rows"].append({"step": step, **{k.split("/")[1]: v for k, v in values.items()}})
-        write_csv(self.run_dir / "diagnostics.csv", list(self.state["diagnostics_rows"][-1]),
-                  self.state["diagnostics_rows"])
-        return values
+        volatility = float((self.state["volatility_ema"] / (1 - self.BETA ** updates)).sqrt())
+        rows.append({"step": step, "q_volatility": volatility})
+        write_csv(self.run_dir / "diagnostics.csv", list(dict.fromkeys(k for row in rows for k in row)), rows)
+        return {"diagnostics/q_volatility": volatility}
 
     def snapshot(self, agent: Agent, step: int) -> None:
         """Actor and critic at online step t (Q_t, pi_t of SQOR / SQOG), on the --snapshot-every schedule."""
@@ -1482,15 +1476,13 @@ class CriticDiagnostics:
 
 def critic_shift_and_diagnostics(args: Args, agent: Agent, run_dir: Path, state: dict, act_dim: int,
                                  device: torch.device) -> tuple[tuple | None, CriticDiagnostics | None]:
-    """The online phase's uses of Eq. 3.5's Q_off (frozen) and fixed actions: (Q_off, actions) for the critic-shift
-    penalty (--critic-shift-alpha > 0, else None) and the --diagnostics logger (else None), which measures the shift."""
-    if not (args.critic_shift_alpha > 0 or args.diagnostics):
-        return None, None
-    offline_critic = frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device)
-    fixed_actions = fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device)
-    critic_shift = (offline_critic, fixed_actions) if args.critic_shift_alpha > 0 else None
-    diagnostics = CriticDiagnostics(args, run_dir, state, offline_critic, fixed_actions, device) if args.diagnostics else None
-    return critic_shift, diagnostics
+    """Eq. 3.5's penalty terms, (Q_off frozen, the fixed actions) with --critic-shift-alpha > 0 (else None), and the
+    --diagnostics logger (else None)."""
+    critic_shift = None
+    if args.critic_shift_alpha > 0:
+        critic_shift = (frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device),
+                        fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device))
+    return critic_shift, CriticDiagnostics(args, run_dir, state, device) if args.diagnostics else None
 
 
 def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest,

@@ -9,10 +9,13 @@ states of the online buffer collected by step t (drawn with a fixed seed from th
   SQOR(t) = share of states with Delta_t > 0 and Delta_final < 0
   SQOG(t) = mean |Delta_t - Delta_final| over the states where the two signs differ (0 if none)
   delta_mean(t) = the mean of Delta_t: how much Q_t prefers pi_t's actions to pi_off's on the online states
-Q is the ensemble mean; pi_off the offline checkpoint's actor (--load-offline, else the run's offline.pt).
-Writes RUN_DIR/sqor_sqog.csv (a run without snapshots, such as a committed result, is drawn from the one it
-has) and a figure: success, SQOR, SQOG, the mean of Delta_t, and from diagnostics.csv
-the Q-update volatility and the critic shift (and anchor.py's KL to pi_off and its weight beta where
+  critic_shift(t) = KL(softmax Q_off || softmax Q_t) over each state's buffer action and the fixed uniform actions
+                 of Eq. 3.5 (the files' critic_shift_kl; a run with an offline phase)
+Q is the ensemble mean; pi_off the offline checkpoint's actor (--load-offline, else the run's offline.pt), Q_off
+its critic. Writes RUN_DIR/sqor_sqog.csv (a run without snapshots, such as a committed result, is drawn from the
+one it has) and a figure: success, SQOR, SQOG, the mean of Delta_t, the critic shift (from diagnostics.csv where
+a run of an earlier version logged it there, on its last batch), and from diagnostics.csv
+the Q-update volatility (and anchor.py's KL to pi_off and its weight beta where
 plots/scalars.py has written them to scalars.csv), mean over the seeds of each variant (shaded: min to max),
 the step of the largest drop of the mean success marked by a dashed line in every row.
 """
@@ -83,6 +86,13 @@ def run_diagnostics(run_dir: Path, num_states: int = 1000, seed: int = 0) -> lis
     final_critic = copy.deepcopy(agent.critic)
     final_critic.load_state_dict(final["agent"]["critic"])
     buffer = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)["online_buffer"]
+    shift_kl = getattr(module, "critic_shift_kl", None) or importlib.import_module("cql").critic_shift_kl
+    offline_critic, fixed_actions = None, None
+    if args.load_offline or (getattr(args, "offline_steps", 0) and offline_path.exists()):  # sac.py has no Q_off
+        offline_critic = copy.deepcopy(agent.critic)
+        offline_critic.load_state_dict(torch.load(offline_path, map_location="cpu", weights_only=True)["agent"]["critic"])
+        fixed_actions = importlib.import_module("cql").fixed_shift_actions(
+            getattr(args, "critic_shift_actions", 10), buffer["actions"].shape[1], args.seed, torch.device("cpu"))
     rows = []
     for path in snapshots:
         snapshot = torch.load(path, map_location="cpu", weights_only=True)
@@ -100,11 +110,15 @@ def run_diagnostics(run_dir: Path, num_states: int = 1000, seed: int = 0) -> lis
             a_t, a_off = agent.actor.eval().act(obs, deterministic=False), offline_actor.eval().act(obs, deterministic=False)
             delta_t = preference_gaps(agent.critic, obs, a_t, a_off).numpy()
             delta_final = preference_gaps(final_critic, obs, a_t, a_off).numpy()
+            shift = (float(shift_kl(agent.critic, offline_critic, obs, buffer["actions"][idx], fixed_actions))
+                     if offline_critic is not None else float("nan"))
         sqor, sqog = sqor_sqog(delta_t, delta_final)
-        rows.append({"step": step, "sqor": sqor, "sqog": sqog, "delta_mean": float(delta_t.mean()), "states": len(idx)})
+        rows.append({"step": step, "sqor": sqor, "sqog": sqog, "delta_mean": float(delta_t.mean()), "states": len(idx),
+                     "critic_shift": shift})
+
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, ["step", "sqor", "sqog", "delta_mean", "states"])
+            writer = csv.DictWriter(f, ["step", "sqor", "sqog", "delta_mean", "states", "critic_shift"])
             writer.writeheader()
             writer.writerows(rows)
 
@@ -210,7 +224,11 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
                 skipped.append(f"skipping {run.dir}: {e}")
                 continue
             print(f"{run.dir}: {e}; using its sqor_sqog.csv", file=sys.stderr)
-        groups[f"{run.task}: {labels[run.dir]}"].append((run, rows, read_diagnostics_csv(run.dir)))
+        columns = read_diagnostics_csv(run.dir)
+        shifts = [(r["step"], r["critic_shift"]) for r in rows if "critic_shift" in r and not np.isnan(r["critic_shift"])]
+        if "critic_shift" not in columns and shifts:  # computed from the snapshots (runs of earlier versions logged it)
+            columns["critic_shift"] = tuple(np.array(c, dtype=float) for c in zip(*shifts))
+        groups[f"{run.task}: {labels[run.dir]}"].append((run, rows, columns))
     for line in skipped:
         print(line, file=sys.stderr)
     if not groups:

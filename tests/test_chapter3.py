@@ -139,11 +139,11 @@ class ScalarSink:
 def test_volatility_is_zero_for_a_still_critic_and_matches_a_hand_computation(tmp_path):
     args, agent = tiny_agent()
     state = {}
-    d = cql.CriticDiagnostics(args, tmp_path, state, None, None, torch.device("cpu"))
+    d = cql.CriticDiagnostics(args, tmp_path, state, torch.device("cpu"))
     batch = toy_batch(4, 2, 16)
     sink = ScalarSink()
     d.after(agent, batch, d.before(agent, batch))
-    sink.scalars(d.log(agent, 1), 1)
+    sink.scalars(d.log(1), 1)
     assert sink.logged[-1][1]["diagnostics/q_volatility"] == 0.0
     changes = []
     for c in (0.5, -2.0):  # shift every member's output by c: the ensemble-mean Q moves by exactly c
@@ -152,7 +152,7 @@ def test_volatility_is_zero_for_a_still_critic_and_matches_a_hand_computation(tm
             agent.critic.head.bias.add_(c)
         d.after(agent, batch, before)
         changes.append(c * c)
-    sink.scalars(d.log(agent, 3), 3)
+    sink.scalars(d.log(3), 3)
     m = 0.0
     for change in [0.0] + changes:
         m = 0.9 * m + 0.1 * change
@@ -195,7 +195,7 @@ def test_diagnostics_change_no_number_of_a_run(pointmaze_data, tmp_path, algo):
     assert all(torch.equal(v, weights(b)[k]) for k, v in weights(a).items())
     assert (plain / "evals.csv").read_text().split("\n")[1:] != [] and not (plain / "diagnostics").exists()
     rows = (watched / "diagnostics.csv").read_text().splitlines()
-    assert rows[0] == ("step,q_volatility" if algo == "sac" else "step,q_volatility,critic_shift") and len(rows) > 2
+    assert rows[0] == "step,q_volatility" and len(rows) > 2  # the critic shift is computed from the snapshots
     steps = range(0, extra.get("online_steps", 120), 40)
     assert sorted(p.name for p in (watched / "diagnostics").iterdir()) == sorted(f"step_{t}.pt" for t in steps)
     if algo == "cql":  # the plot script's end-to-end path on this run
@@ -204,6 +204,17 @@ def test_diagnostics_change_no_number_of_a_run(pointmaze_data, tmp_path, algo):
         sqor = np.genfromtxt(watched / "sqor_sqog.csv", delimiter=",", names=True)
         assert sqor["step"].tolist() == [40.0, 80.0] and ((0 <= sqor["sqor"]) & (sqor["sqor"] <= 1)).all()
         assert np.isfinite(sqor["delta_mean"]).all()  # Q_t(s, pi_t) - Q_t(s, pi_off), averaged over the states
+        # the critic shift from the snapshots: 0 where Q_t is still Q_off (step 40: the warm-up's last step, before any
+        # online update), > 0 after updates
+        off = tmp_path / "off"
+        cql.main(tiny_args(cql, tmp_path, "off", online_steps=0))
+        loaded = module.main(tiny_args(module, tmp_path, "loaded", diagnostics=True, snapshot_every=40,
+                                       load_offline=str(off / "offline.pt")))
+        rows = diag_plot.run_diagnostics(loaded, 50)
+        assert [r["step"] for r in rows] == [40, 80] and rows[0]["critic_shift"] == 0 < rows[1]["critic_shift"], rows
+        agent_q_off = torch.load(off / "offline.pt", weights_only=True)["agent"]["critic"]
+        snapshot = torch.load(loaded / "diagnostics" / "step_0.pt", weights_only=True)["critic"]
+        assert all(torch.equal(agent_q_off[k], snapshot[k]) for k in agent_q_off)  # step 0: Q_t is Q_off
         copy = tmp_path / "committed"  # a result's small files only: the figure is drawn from its sqor_sqog.csv
         copy.mkdir()
         for name in ("config.json", "evals.csv", "diagnostics.csv", "sqor_sqog.csv"):

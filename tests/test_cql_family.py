@@ -88,8 +88,8 @@ def test_the_reading_part_fits_two_columns_of_a_side_by_side_diff():
         main = text[text.index("def main("):text.index("# ---- run bookkeeping ----")]
         for bookkeeping in ("guard.", "stop.", "restore_or_start(", "save_run_file(", "last_log", "logger."):
             assert bookkeeping not in main, (algo, bookkeeping)
-        # issue 48's budget for what a student reads: cql.py's method and loop in 720 lines, anchor.py's in 790
-        assert len(reading) <= {"cql": 720, "anchor": 790}.get(algo, len(reading)), (algo, len(reading))
+        # issue 67's budget for what a student reads (the method moved up): cql.py's in 740 lines, anchor.py's in 810
+        assert len(reading) <= {"cql": 740, "anchor": 810}.get(algo, len(reading)), (algo, len(reading))
 
 
 def origin(algo, name, defined):
@@ -123,10 +123,12 @@ def test_no_file_defines_what_it_never_uses(algo):
 # high-UTD forms) are held to 100 lines. iql.py lacks the critic-shift
 # penalty and the CQL term (thesis §3.3 is CQL's) and has WSRL's IQL settings in its own preset table; wsrl.py its
 # online backup flag; each file the domains of its own flags. (iql: 460 -> 470 when the reading part was
-# wrapped at 110 columns, issue 48: its own preset lines break where cql.py's do not.)
+# wrapped at 110 columns, issue 48: its own preset lines break where cql.py's do not; 470 -> 480 when the critic
+# shift of the diagnostics moved to plots/diagnostics.py, issue 67: iql.py dropped the shift's three functions, so
+# only its deletions grew, and its additions fell from 214 to 207.)
 @pytest.mark.parametrize("base,other,limit,added_limit", [("cql", "anchor", 120, 120), ("cql", "calql", 160, 160),
                                                           ("cql", "sac", 440, 100), ("calql", "wsrl", 135, 135),
-                                                          ("cql", "porl", 130, 130), ("cql", "iql", 470, 345)])
+                                                          ("cql", "porl", 130, 130), ("cql", "iql", 480, 345)])
 def test_diff_against_the_base_file_stays_small(base, other, limit, added_limit):
     out = subprocess.run(["diff", str(ALGOS / f"{base}.py"), str(ALGOS / f"{other}.py")], capture_output=True,
                          text=True).stdout
