@@ -530,6 +530,7 @@ def load_dataset(task_name: str, dataset: str | None = None) -> OfflineData:
     """The task's offline data from `dataset` (Minari id, .hdf5 path, or .npy paths; default per task)."""
     task = get_task(task_name)
     dataset = dataset or task.default_dataset
+    refuse_non_regular(dataset)
     if Path(dataset).is_dir():
         raise DatasetError(f"--dataset {dataset}: a folder; give a D4RL-format .hdf5 file, AWAC-format .npy files or a "
                            f"Minari id (a dataset in a folder of Minari datasets: set MINARI_DATASETS_PATH to that folder)")
@@ -538,13 +539,45 @@ def load_dataset(task_name: str, dataset: str | None = None) -> OfflineData:
     if dataset.endswith(".npy") or ".npy," in dataset:
         if task.domain != "adroit":
             raise DatasetError(f"AWAC-format .npy files are for the adroit binary tasks, not {task.name!r}")
-        data = _load_awac(task, dataset.split(","))
+        paths = dataset.split(",")
+        if "" in paths:
+            raise DatasetError(f"--dataset {dataset}: holds an empty path (a comma too many?); give the .npy files "
+                               "separated by single commas")
+        resolved = [os.path.realpath(p) for p in paths]
+        twice = next((p for p, r in zip(paths, resolved) if resolved.count(r) > 1), None)
+        if twice is not None:
+            raise DatasetError(f"--dataset {dataset}: names {twice} twice, which would count its transitions twice")
+        for path in paths:
+            refuse_non_regular(path)
+        data = _load_awac(task, paths)
     elif dataset.endswith((".hdf5", ".h5")):
         data = _load_d4rl_hdf5(task, dataset)
     else:
         data = _load_minari(task, dataset)
     _check_fits(task, data)
     return data
+
+
+def refuse_non_regular(path: str) -> None:
+    """A path that exists but is neither a regular file nor a folder (a FIFO, a device: reading it would hang or never
+    end) is refused."""
+    if Path(path).exists() and not (Path(path).is_file() or Path(path).is_dir()):
+        raise DatasetError(f"--dataset {path}: not a regular file (a FIFO, a device or a socket); give a dataset file "
+                           "(copy it to one first)")
+
+
+def refuse_stray_terminals(task: Task, source: str, terminals: np.ndarray, success: np.ndarray, rows: str,
+                           offset: int = 0) -> None:
+    """Terminals come only on success steps (never on a time limit): a terminal elsewhere would cut the data
+    silently in Cal-QL's processing and bootstrap nothing from a state that goes on. Kitchen's terminals are the
+    files' own (D4RL marks episode ends there) and are not checked."""
+    if task.domain == "kitchen":
+        return
+    stray = np.asarray(terminals, dtype=bool) & ~np.asarray(success, dtype=bool)
+    if stray.any():
+        raise DatasetError(f"{source}: a terminal on a step that is not a success, first at row "
+                           f"{offset + int(np.argmax(stray))} {rows} ({int(stray.sum()):,} such rows): terminals mark "
+                           "success steps only; clear the others (a time limit is a timeout, not a terminal)")
 
 
 def _load_minari(task: Task, dataset_id: str) -> OfflineData:
@@ -590,6 +623,7 @@ def _load_minari(task: Task, dataset_id: str) -> OfflineData:
         else:
             success = (rewards > 0) | np.asarray(ep.infos.get("success", np.zeros(len(rewards) + 1)), dtype=bool)[1:]
             raw = success.astype(np.float64)
+        refuse_stray_terminals(task, source, ep.terminations, success, "of the dataset's steps", rows - len(rewards))
         terminals = success | np.asarray(ep.terminations, dtype=bool)
         ends = np.asarray(ep.truncations, dtype=bool) | terminals
         parts.append((obs[:-1], np.asarray(ep.actions), raw, obs[1:], terminals, ends))
@@ -662,6 +696,7 @@ def _load_d4rl_hdf5(task: Task, path: str) -> OfflineData:
     else:
         success = rewards > 0
         raw = success.astype(np.float64)
+    refuse_stray_terminals(task, source, terminals, success, "of the file")
     terminals = terminals | success
     ends = timeouts | terminals
     part = (obs, actions, raw, next_obs, terminals, ends)
@@ -746,8 +781,9 @@ def _assemble(task: Task, parts: list[tuple], layout: str, source: str) -> Offli
             raise DatasetError(f"{source}: no trajectory ever succeeds, so Cal-QL's processing leaves nothing")
         kept = sum(len(p[0]) for p in parts)
         if kept < 0.9 * rows:  # more than a small share dropped: said, so that a mislabelled file shows
-            print(f"[data] {source}: Cal-QL's processing kept {kept:,} of {rows:,} rows (it drops the steps after a "
-                  "trajectory's last success, and trajectories that never succeed)", flush=True)
+            print(f"[data] {source}: Cal-QL's processing kept {kept:,} of {rows:,} rows and {len(parts):,} of "
+                  f"{len(trajectories):,} trajectories (it drops the steps after a trajectory's last success, and "
+                  "trajectories that never succeed)", flush=True)
     obs, actions, raw, next_obs, terminals, ends = (np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(6))
     terminals = terminals.astype(bool)
     ends = ends.astype(bool) | terminals

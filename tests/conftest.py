@@ -31,13 +31,17 @@ def pytest_configure(config):
 
 @pytest.fixture(autouse=True)
 def minari_cache(tmp_path, monkeypatch):
-    """Every test gets an empty Minari cache of its own and must leave no maze xml behind."""
+    """Every test gets an empty Minari cache and a temp folder of its own (TMPDIR, for its subprocesses too), and must
+    leave no maze xml in it: gymnasium-robotics writes one per maze env there, so another process's envs (a CI job
+    beside this one) cannot trip the check."""
     cache = tmp_path / "minari"
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(cache))
-    pattern = os.path.join(tempfile.gettempdir(), "ant_maze*.xml")
-    before = set(glob.glob(pattern))
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(temp))
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
     yield cache
-    leaked = set(glob.glob(pattern)) - before
+    leaked = glob.glob(os.path.join(temp, "ant_maze*.xml"))
     assert not leaked, f"maze xml files left in the temp dir: {sorted(leaked)}"
 
 

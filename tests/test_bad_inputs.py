@@ -163,11 +163,30 @@ def test_awac_trajectories_whose_columns_disagree_are_refused(tmp_path):
     refuses_dataset(path, "key 'actions' holds a non-finite value (nan or inf), first at row 2 of trajectory 0")
 
 
-def test_what_the_processing_drops_is_said(tmp_path, capsys):
+def test_terminals_only_on_success_steps_and_what_the_processing_drops_is_said(tmp_path, capsys):
+    """A terminal on a step that is not a success (here every step: the processing would keep 1 row of 12, silently
+    for the wrong reason) is refused at its first row; the routine line gives rows and trajectories."""
     path = tmp_path / "terminal-everywhere.hdf5"
     door_hdf5(path, terminals=np.ones(12, bool))
+    refuses_dataset(path, "a terminal on a step that is not a success, first at row 0 of the file (11 such rows)")
+    door_hdf5(path := tmp_path / "plain.hdf5")
     loaded = data.load_dataset("door-binary", str(path))
-    assert len(loaded) == 1 and "Cal-QL's processing kept 1 of 12 rows (it drops" in capsys.readouterr().out
+    assert len(loaded) == 4 and "Cal-QL's processing kept 4 of 12 rows and 1 of 3 trajectories (it drops" in \
+        capsys.readouterr().out
+
+
+def test_a_fifo_a_device_a_repeated_file_and_an_empty_path_are_refused(tmp_path):
+    """A FIFO as --dataset would hang for ever, /dev/zero never end; the same .npy twice doubles the data."""
+    fifo = tmp_path / "fifo.hdf5"
+    os.mkfifo(fifo)
+    refuses_dataset(fifo, "not a regular file (a FIFO, a device or a socket)")
+    os.mkfifo(tmp_path / "fifo.npy")
+    refuses_dataset(tmp_path / "fifo.npy", "not a regular file")
+    refuses_dataset("/dev/zero", "--dataset /dev/zero: not a regular file")
+    demo = tmp_path / "demo.npy"
+    awac_npy(demo)
+    refuses_dataset(f"{demo},{demo}", f"names {demo} twice, which would count its transitions twice")
+    refuses_dataset(f"{demo},", "holds an empty path (a comma too many?)")
 
 
 def test_a_folder_or_an_unknown_file_as_dataset_is_refused(tmp_path):
