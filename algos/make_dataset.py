@@ -5,16 +5,21 @@
   python algos/make_dataset.py pen-binary --demos ../shared/data/awac/pen2_sparse.npy   # AWAC's human demos + BC
 
 A build writes into a staging folder next to the cache and moves the finished dataset into place,
-so an interrupted build leaves nothing in the cache. `--force` replaces an existing dataset.
+so an interrupted build leaves nothing in the cache: SIGTERM and Ctrl-C remove the staging folder, and a later
+build removes those a killed build left (a build holds a lock on its own). `--force` replaces an existing dataset.
+A bad flag or a missing or unreadable policy is refused in one line with exit status 2, before anything is written.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
+import math
 import os
 import pickle
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -31,16 +36,43 @@ DAPG_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "dap
 POINTMAZE_SIZES = {"pointmaze-umaze": 100_000, "pointmaze-medium": 200_000, "pointmaze-large": 300_000}
 
 
+def refuse(message: str):
+    """Bad input: one line on stderr and exit status 2, as the algorithm files' refusals."""
+    print(f"error: {message}", file=sys.stderr)
+    refusal = SystemExit(message)
+    refusal.code = 2
+    raise refusal
+
+
 # ---- writing a Minari dataset atomically ----
+def remove_stale_staging(root: Path) -> None:
+    """Staging folders of builds that were killed (SIGKILL: no cleanup ran) are removed, and said: a build holds
+    an flock on its folder's lock file, so a running build's folder is left alone."""
+    for staging in sorted(root.glob(".staging-*")):
+        lock_path = staging / "build.lock"
+        try:
+            with open(lock_path, "a") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held: a running build's own
+        except BlockingIOError:
+            continue
+        except OSError:  # not a folder of ours to look into: leave it
+            continue
+        shutil.rmtree(staging, ignore_errors=True)
+        print(f"[make_dataset] removed {staging}, left by a build that was killed", flush=True)
+
+
 @contextlib.contextmanager
 def _staged_minari_path(dataset_id: str, force: bool):
     """Point Minari at a staging folder; on success move the dataset into the real cache."""
     root = data.minari_root()
     final = root / dataset_id
     if (final / "data").exists() and not force:
-        raise SystemExit(f"{dataset_id} already exists in {root}; pass --force to rebuild it")
+        refuse(f"{dataset_id} already exists in {root}; pass --force to rebuild it")
     root.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(root)
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=root))
+    build_lock = open(staging / "build.lock", "w")  # held for the build's life: its folder is not stale
+    fcntl.flock(build_lock, fcntl.LOCK_EX)
     previous = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(staging)
     try:
@@ -61,6 +93,7 @@ def _staged_minari_path(dataset_id: str, force: bool):
         else:
             os.environ["MINARI_DATASETS_PATH"] = previous
         shutil.rmtree(staging, ignore_errors=True)
+        build_lock.close()
 
 
 def code_permalink() -> str:
@@ -224,12 +257,15 @@ class DapgPolicy:
     """The DAPG Gaussian MLP policy as numpy: mean action and the per-dimension std."""
 
     def __init__(self, path: Path):
-        if not path.exists():
-            raise SystemExit(f"DAPG policy {path} not found. It ships in the project's shared/data/dapg/ folder "
-                             "(not in a user's clone); pass --policy-path to point at a copy.")
-        with open(path, "rb") as f:
-            policy = _DapgUnpickler(f).load()
-        model = policy.model
+        if not path.is_file():
+            refuse(f"DAPG policy {path} not found. It ships in the project's shared/data/dapg/ folder (not in a "
+                   "user's clone); pass --policy-path to point at a copy.")
+        try:
+            with open(path, "rb") as f:
+                policy = _DapgUnpickler(f).load()
+            model = policy.model
+        except Exception as e:  # not a pickle, or not an mjrl policy's
+            refuse(f"--policy-path {path}: not a DAPG policy pickle ({type(e).__name__}: {str(e)[:120]})")
         as_np = lambda t: t.detach().cpu().numpy().astype(np.float64)  # noqa: E731
         self.in_shift, self.in_scale = as_np(model.in_shift), as_np(model.in_scale)
         self.out_shift, self.out_scale = as_np(model.out_shift), as_np(model.out_scale)
@@ -354,7 +390,7 @@ def build_adroit(task_name: str, policy_path: Path | None = None, num_expert: in
         try:
             expert_eps = human_demo_episodes(demos)
         except data.DatasetError as e:
-            raise SystemExit(f"error: --demos {demos}: {e}") from None
+            refuse(f"--demos {demos}: {e}")
         num_expert = len(expert_eps)
         env = data.TaskEnv(task, "minari", train=False, horizon=bc_horizon or AWAC_MAX_PATH_LENGTH)
     rng = np.random.default_rng(seed)
@@ -404,7 +440,7 @@ def human_dataset_id(task_name: str) -> str:
     return f"generated/{task_name}-human-v0"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     builders = [n for n, t in data.TASKS.items() if t.domain in ("pointmaze", "adroit")]
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", help=f"one of: {', '.join(builders)}")
@@ -424,9 +460,27 @@ def main() -> None:
     p.add_argument("--num-bc", type=int, default=500, help="adroit: BC-policy rollouts")
     p.add_argument("--bc-noise", type=float, default=0.1, help="adroit: Gaussian noise on the BC policy's actions")
     p.add_argument("--bc-steps", type=int, default=3000, help="adroit: BC training steps")
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    domains = [("--seed", args.seed, 0 <= args.seed < 2**32, "a whole number in [0, 2^32)"),
+               ("--num-transitions", args.num_transitions, args.num_transitions is None or args.num_transitions >= 1,
+                "a whole number >= 1"),
+               ("--noise", args.noise, math.isfinite(args.noise) and args.noise >= 0, "a finite number >= 0"),
+               ("--degraded-fraction", args.degraded_fraction, 0 <= args.degraded_fraction <= 1, "in [0, 1]"),
+               ("--num-expert", args.num_expert, args.num_expert is None or args.num_expert >= 1, "a whole number >= 1"),
+               ("--num-bc", args.num_bc, args.num_bc >= 0, "a whole number >= 0"),
+               ("--bc-noise", args.bc_noise, math.isfinite(args.bc_noise) and args.bc_noise >= 0, "a finite number >= 0"),
+               ("--bc-steps", args.bc_steps, args.bc_steps >= 1, "a whole number >= 1"),
+               ("--bc-horizon", args.bc_horizon, args.bc_horizon is None or args.bc_horizon >= 1, "a whole number >= 1")]
+    for flag, value, ok, allowed in domains:  # before anything is read or written
+        if not ok:
+            refuse(f"{flag} {value}: must be {allowed}")
+    # SIGTERM (a kill, Slurm) ends the build through its cleanup, as Ctrl-C does: no staging folder is left
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     if args.task not in builders:
         p.error(f"cannot build {args.task!r} here; buildable tasks: {', '.join(builders)}")
+    dataset_id = human_dataset_id(args.task) if args.demos else data.get_task(args.task).default_dataset
+    if (data.minari_root() / dataset_id / "data").exists() and not args.force:  # before the build, not after it
+        refuse(f"{dataset_id} already exists in {data.minari_root()}; pass --force to rebuild it")
     if data.get_task(args.task).domain == "pointmaze":
         if args.demos is not None or args.bc_horizon is not None:
             p.error("--demos and --bc-horizon are for the adroit binary tasks")
@@ -435,8 +489,6 @@ def main() -> None:
         if args.demos is not None and (args.num_expert is not None or args.policy_path is not None):
             p.error("--demos takes the demonstrations from its file: --num-expert and --policy-path are for the "
                     "DAPG expert's stand-in")
-        if args.bc_horizon is not None and args.bc_horizon < 1:
-            p.error(f"--bc-horizon {args.bc_horizon}: steps per rollout, at least 1")
         build_adroit(args.task, args.policy_path, 25 if args.num_expert is None else args.num_expert, args.num_bc,
                      args.bc_noise, args.bc_steps, args.seed, args.force, args.demos, args.bc_horizon)
 

@@ -1,6 +1,8 @@
 """The task and dataset layer (algos/data.py, algos/make_dataset.py), all offline."""
 
 
+import os
+
 import h5py
 import numpy as np
 import pytest
@@ -466,3 +468,60 @@ def test_dataset_build_is_quiet_and_records_its_env(minari_cache):
     dataset = minari.load_dataset("generated/pointmaze-umaze-v0")
     assert dataset.spec.env_spec.id == "PointMaze_UMaze-v3"
     assert "make_dataset.py" in dataset.storage.metadata["code_permalink"]
+
+
+# ---- make_dataset.py's bad inputs and interrupted builds (issue 68) ----
+def _refused_build(argv, says, capsys):
+    with pytest.raises(SystemExit) as refusal:
+        make_dataset.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert refusal.value.code == 2 and len(err.splitlines()) == 1 and says in err, err
+
+
+def test_a_build_refuses_numbers_outside_their_domain_before_anything_is_written(minari_cache, capsys, tmp_path):
+    make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=500, seed=0)
+    built = {p: p.read_bytes() for p in minari_cache.rglob("*") if p.is_file()}
+    for argv, says in ((["--num-transitions", "-5", "--force"], "--num-transitions -5: must be a whole number >= 1"),
+                       (["--noise", "nan", "--force"], "--noise nan: must be a finite number >= 0"),
+                       (["--degraded-fraction", "2", "--force"], "--degraded-fraction 2.0: must be in [0, 1]"),
+                       ([], "generated/pointmaze-umaze-v0 already exists")):
+        _refused_build(["pointmaze-umaze", *argv], says, capsys)
+    assert {p: p.read_bytes() for p in minari_cache.rglob("*") if p.is_file()} == built
+    not_a_pickle = tmp_path / "policy.pickle"
+    not_a_pickle.write_text("not a pickle")
+    _refused_build(["door-binary", "--policy-path", str(not_a_pickle)], "not a DAPG policy pickle (UnpicklingError", capsys)
+    _refused_build(["door-binary", "--policy-path", str(tmp_path / "none.pickle")], "none.pickle not found", capsys)
+
+
+def test_a_killed_builds_staging_is_removed_and_a_running_ones_kept(minari_cache, monkeypatch, capsys):
+    """SIGTERM during the write runs the cleanup (no staging folder left, exit 143); a folder a SIGKILL-ed build left
+    is removed by the next build, which says so, while one whose build still holds its lock is kept."""
+    import fcntl
+    import signal
+
+    import minari
+
+    make_dataset.build_pointmaze("pointmaze-umaze", num_transitions=500, seed=0)
+    stale, running = minari_cache / ".staging-killed", minari_cache / ".staging-running"
+    for folder in (stale, running):
+        folder.mkdir()
+        (folder / "part.hdf5").write_bytes(b"half a dataset")
+    held = open(running / "build.lock", "w")
+    fcntl.flock(held, fcntl.LOCK_EX)
+    create = minari.create_dataset_from_buffers
+
+    def killed_mid_write(dataset_id, *args, **kwargs):
+        create(dataset_id, *args, **kwargs)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", killed_mid_write)
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            make_dataset.main(["pointmaze-umaze", "--num-transitions", "500", "--force"])
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    assert f"removed {stale}, left by a build that was killed" in capsys.readouterr().out
+    assert sorted(p.name for p in minari_cache.glob(".staging-*")) == [".staging-running"]
+    held.close()
