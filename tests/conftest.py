@@ -1,3 +1,4 @@
+import getpass
 import glob
 import os
 import subprocess
@@ -14,6 +15,10 @@ import torch
 os.environ["OMP_NUM_THREADS"] = "1"
 torch.set_num_threads(1)
 
+# Inductor's compile cache stays where it is by default (the machine's temp dir), shared by every test and run, though
+# each test gets a temp dir of its own below
+os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(tempfile.gettempdir(),
+                                                              f"torchinductor_{getpass.getuser()}"))
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "algos"))
 SHARED = ROOT.parent / "shared"
