@@ -774,15 +774,21 @@ def awac_trajectories(path: str) -> list[tuple[np.ndarray, ...]]:
 def _assemble(task: Task, parts: list[tuple], layout: str, source: str) -> OfflineData:
     """Concatenate trajectories; adroit gets Cal-QL's processing; everything gets checked shapes."""
     if task.domain == "adroit":
-        trajectories = _split_trajectories(parts)
+        trajectories = _split_trajectories(parts)  # pieces: they end at every success step too
         rows = sum(len(p[0]) for p in trajectories)
-        parts = [p for p in map(_calql_adroit_processing, trajectories) if p is not None]
+        # a piece that starts where the last one ended continues its trajectory
+        starts = [k == 0 or not np.array_equal(trajectories[k - 1][3][-1], trajectories[k][0][0])
+                  for k in range(len(trajectories))]
+        trajectory_of = np.cumsum(starts) - 1
+        processed = list(map(_calql_adroit_processing, trajectories))
+        parts = [p for p in processed if p is not None]
         if not parts:
             raise DatasetError(f"{source}: no trajectory ever succeeds, so Cal-QL's processing leaves nothing")
         kept = sum(len(p[0]) for p in parts)
         if kept < 0.9 * rows:  # more than a small share dropped: said, so that a mislabelled file shows
-            print(f"[data] {source}: Cal-QL's processing kept {kept:,} of {rows:,} rows and {len(parts):,} of "
-                  f"{len(trajectories):,} trajectories (it drops the steps after a trajectory's last success, and "
+            kept_trajectories = len({trajectory_of[k] for k, p in enumerate(processed) if p is not None})
+            print(f"[data] {source}: Cal-QL's processing kept {kept:,} of {rows:,} rows and {kept_trajectories:,} of "
+                  f"{trajectory_of[-1] + 1:,} trajectories (it drops the steps after a trajectory's last success, and "
                   "trajectories that never succeed)", flush=True)
     obs, actions, raw, next_obs, terminals, ends = (np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(6))
     terminals = terminals.astype(bool)

@@ -171,7 +171,7 @@ def test_terminals_only_on_success_steps_and_what_the_processing_drops_is_said(t
     refuses_dataset(path, "a terminal on a step that is not a success, first at row 0 of the file (11 such rows)")
     door_hdf5(path := tmp_path / "plain.hdf5")
     loaded = data.load_dataset("door-binary", str(path))
-    assert len(loaded) == 4 and "Cal-QL's processing kept 4 of 12 rows and 1 of 3 trajectories (it drops" in \
+    assert len(loaded) == 4 and "Cal-QL's processing kept 4 of 12 rows and 1 of 2 trajectories (it drops" in \
         capsys.readouterr().out
 
 

@@ -351,7 +351,7 @@ def test_awac_pen_demonstrations_load(capsys):
     assert loaded.success_fraction() == 1.0 and int(loaded.terminals.sum()) == int(sum(
         (np.asarray(t["rewards"][:199]) == 0)[:np.flatnonzero(np.asarray(t["rewards"][:199]) == 0)[-1] + 1].sum()
         for t in raw if (np.asarray(t["rewards"][:199]) == 0).any()))
-    assert "kept 2,939 of 4,975 rows" in capsys.readouterr().out
+    assert "kept 2,939 of 4,975 rows and 17 of 25 trajectories" in capsys.readouterr().out
 
 
 def test_minari_wrong_shape_names_key_and_shapes():
