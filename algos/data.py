@@ -776,8 +776,9 @@ def _assemble(task: Task, parts: list[tuple], layout: str, source: str) -> Offli
     if task.domain == "adroit":
         trajectories = _split_trajectories(parts)  # pieces: they end at every success step too
         rows = sum(len(p[0]) for p in trajectories)
-        # a piece that starts where the last one ended continues its trajectory
-        starts = [k == 0 or not np.array_equal(trajectories[k - 1][3][-1], trajectories[k][0][0])
+        # a piece that starts where the last one ended, at a success, continues its trajectory
+        starts = [k == 0 or not (trajectories[k - 1][2][-1] == 0.0
+                                 and np.array_equal(trajectories[k - 1][3][-1], trajectories[k][0][0]))
                   for k in range(len(trajectories))]
         trajectory_of = np.cumsum(starts) - 1
         processed = list(map(_calql_adroit_processing, trajectories))

@@ -338,7 +338,7 @@ def test_a_seed_numpy_cannot_take_and_an_overlong_name_are_refused(tmp_path, no_
 
     refused(lambda: cql.main(tiny_args(cql, tmp_path, seed=2**32)), "--seed 4294967296: must be a whole number in [0, 2^32)")
     refused(lambda: cql.main(tiny_args(cql, tmp_path, "x" * 256)), "holds a name of over 255 bytes")
-    assert list(tmp_path.iterdir()) == []
+    assert [p.name for p in tmp_path.iterdir()] == ["tmp"]  # the test's own TMPDIR, and no run directory
 
 
 def test_two_default_run_directories_started_in_one_second_differ(monkeypatch, tmp_path):
