@@ -1125,8 +1125,9 @@ def read_checkpoint(path: Path | str, flag: str) -> dict:
     try:
         with zipfile.ZipFile(path) as archive:
             damaged = archive.testzip()  # the first member whose CRC does not match, or None
-        if damaged is not None:
-            raise ValueError(f"its member {damaged} fails its CRC check: damaged; copy it again or give an earlier one")
+        if damaged is not None:  # refuse() exits: not caught below
+            refuse(f"{flag} {path}: its member {damaged} fails its CRC check: damaged (a bad copy, a flipped bit); "
+                   "copy it again, or give an earlier one")
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch's own message, first line: a partial copy, another kind of file, ...
         unsafe = re.search(r"GLOBAL [\w.]+", str(e))  # what weights_only would not unpickle
