@@ -35,6 +35,7 @@ import importlib
 import io
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -229,8 +230,11 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
     for key in ("tasks", "seeds", "algos"):
         if not isinstance(grid.get(key), list) or not grid[key]:
             raise GridError(f"grid {path}: `{key}` must be a non-empty list")
-    if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in grid["seeds"]):
-        raise GridError(f"grid {path}: `seeds` must be whole numbers >= 0, not {grid['seeds']}")
+        twice = next((v for v in grid[key] if grid[key].count(v) > 1), None)
+        if twice is not None:  # two jobs on one run directory
+            raise GridError(f"grid {path}: `{key}` names {twice!r} twice; each run needs its own")
+    if not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**32 for s in grid["seeds"]):
+        raise GridError(f"grid {path}: `seeds` must be whole numbers in [0, 2^32), not {grid['seeds']}")
     for task in grid["tasks"]:
         if task not in data.TASKS:
             raise GridError(f"grid {path}: unknown task {task!r}; valid tasks: {', '.join(data.TASKS)}")
@@ -240,6 +244,9 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
     # absolute before anything: the runs start in the repository, the sweep looks from wherever it was launched. A grid's
     # relative root is under the repository (the shipped grids' runs/sweeps/...), a --root under the current directory
     root_dir = Path(root).absolute() if root else REPO / (grid.get("root") or f"runs/sweeps/{path.stem}")
+    existing = next(p for p in (root_dir, *root_dir.parents) if p.exists())
+    if not existing.is_dir():
+        raise GridError(f"grid {path}: its root {root_dir} is under {existing}, a file, so no run folder can be made")
     common = as_flags(grid.get("flags", {}), f"{path} [flags]")
     offline_flags = as_flags(grid.get("offline", {}), f"{path} [offline]")
     online_flags = as_flags(grid.get("online", {}), f"{path} [online]")
@@ -250,6 +257,10 @@ def load_grid(path: Path, root: Optional[str] = None) -> list[Job]:
         if not isinstance(variants, dict) or not variants:
             raise GridError(f"grid {path}: [algo.{algo}.variants] holds no variant, so {algo} would not run; remove it "
                             f"(one run called \"default\") or add [algo.{algo}.variants.NAME] tables")
+        for name in variants:  # one path component: the run folder is named after it
+            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", name) or set(name) == {"."}:
+                raise GridError(f"grid {path}: variant name {name!r} of {algo}: a variant names its run folder, so it "
+                                "is one name of letters, digits and . _ + - (no / and not . or ..)")
         return as_flags(table, f"{path} [algo.{algo}]"), variants
 
     jobs, offline_jobs = [], {}
@@ -486,22 +497,29 @@ def main(a: SweepArgs) -> int:
         raise GridError("algos/sweep.py needs submitit: pip install -r requirements.txt")
     folder = jobs[0].run_dir.parents[2] / ".submitit"
     folder.mkdir(parents=True, exist_ok=True)
-    lock = folder / "sweep.pid"
-    if a.cluster == "local" and lock.exists():
-        pid = int(lock.read_text() or 0)
+    # the sweep holds an flock on sweep.pid for its life: a second sweep of the root is refused, and a file a killed
+    # sweep left (or one holding anything at all) is taken over, whatever pid it names
+    lock = open(folder / "sweep.pid", "a+")
+    if a.cluster == "local":
         try:
-            os.kill(pid, 0)
-            raise GridError(f"another sweep (pid {pid}) is running on {folder.parent}; wait for it or stop it")
-        except ProcessLookupError:
-            pass
-    lock.write_text(str(os.getpid()))
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            holder = lock.read().strip()[:20] or "?"
+            lock.close()
+            raise GridError(f"another sweep (pid {holder}) is running on {folder.parent}; wait for it or stop it")
+    lock.seek(0)
+    lock.truncate()
+    lock.write(str(os.getpid()))
+    lock.flush()
     (folder / "jobs.json").write_text(json.dumps([dict(index=j.index, name=j.name, run_dir=str(j.run_dir),
                                                        after=j.after.index if j.after else None,
                                                        argv=j.argv(a.python, threads)) for j in jobs], indent=1))
     try:
         return (run_local if a.cluster == "local" else run_slurm)(jobs, a, threads, folder)
     finally:
-        lock.unlink(missing_ok=True)
+        (folder / "sweep.pid").unlink(missing_ok=True)
+        lock.close()
 
 
 if __name__ == "__main__":

@@ -203,7 +203,13 @@ def test_run_directories_are_deterministic_and_follow_the_settings(tmp_path):
     (("seeds = [0]", "seeds = [0"), "not valid TOML"),
     (("seeds = [0]", "seeds = []"), "`seeds` must be a non-empty list"),
     (("[online]", "[onlin]"), "unknown key(s) ['onlin']"),
-    (("seeds = [0]", 'seeds = ["zero"]'), "`seeds` must be whole numbers >= 0"),
+    (("seeds = [0]", 'seeds = ["zero"]'), "`seeds` must be whole numbers in [0, 2^32)"),
+    (("seeds = [0]", "seeds = [4294967296]"), "`seeds` must be whole numbers in [0, 2^32)"),
+    (("seeds = [0]", "seeds = [0, 0]"), "`seeds` names 0 twice; each run needs its own"),
+    (('algos = ["cql", "anchor"]', 'algos = ["cql", "anchor", "cql"]'), "`algos` names 'cql' twice"),
+    (('tasks = ["pointmaze-umaze"]', 'tasks = ["pointmaze-umaze", "pointmaze-umaze"]'), "`tasks` names 'pointmaze-umaze' twice"),
+    (("[algo.sac]", "[algo.anchor.variants.'../../../escape']\n[algo.sac]"), "variant name '../../../escape' of anchor"),
+    (("[algo.sac]", "[algo.anchor.variants.'lr/2e-4']\n[algo.sac]"), "is one name of letters, digits and . _ + -"),
     (("[algo.sac]", "[algo.anchor.variants]\n[algo.sac]"), "[algo.anchor.variants] holds no variant, so anchor would not run"),
     # what the run itself would refuse, by the file's own checks
     (("[algo.anchor]\n", "[algo.anchor]\nactor-lr = 0\n"), "anchor/default: algos/anchor.py refuses these flags: --actor-lr 0.0: must be a finite number > 0"),
@@ -218,6 +224,38 @@ def test_a_bad_grid_is_refused_with_what_is_wrong(tmp_path, edit, message):
     assert message in str(err.value)
     with pytest.raises(SystemExit, match="no such file"):
         sweep.load_grid(tmp_path / "nope.toml")
+
+
+def test_a_root_under_a_file_is_refused_before_any_run(tmp_path):
+    grid = write_grid(tmp_path)
+    (tmp_path / "runs").write_text("a file where the root would be")
+    with pytest.raises(SystemExit, match="is under .*runs, a file, so no run folder can be made"):
+        sweep.load_grid(grid)
+
+
+@pytest.mark.parametrize("content", ["garbage", "", "-1", "1099511627776", str(os.getpid())])
+def test_sweep_pid_is_a_lock_not_a_number_to_trust(tmp_path, content):
+    """What a killed sweep's sweep.pid holds (garbage, nothing, -1, a huge or a reused pid) does not stop the next
+    sweep: the lock is an flock held for the sweep's life; a sweep that holds it is refused."""
+    import fcntl
+
+    grid = write_grid(tmp_path)
+    jobs = sweep.load_grid(grid)
+    folder = jobs[0].run_dir.parents[2] / ".submitit"
+    folder.mkdir(parents=True)
+    (folder / "sweep.pid").write_text(content)
+    for job in jobs:  # every job finished: the sweep has nothing to run
+        job.run_dir.mkdir(parents=True)
+        (job.run_dir / "final.pt").write_text("")
+    out = launch(grid, "--max-parallel", "1")
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    with open(folder / "sweep.pid", "a+") as held:  # a live sweep holds it
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("12345")
+        held.flush()
+        out = launch(grid, "--max-parallel", "1")
+    assert out.returncode == 2 and out.stderr.strip() == (f"error: another sweep (pid 12345) is running on "
+                                                          f"{folder.parent}; wait for it or stop it"), out.stderr
 
 
 def test_dry_run_prints_every_command_in_order_with_its_dependency(tmp_path):
