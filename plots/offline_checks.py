@@ -62,6 +62,10 @@ def load_offline_agent(run_dir: Path):
         checkpoint = torch.load(run_dir / "offline.pt", map_location="cpu", weights_only=True)
     except Exception as e:  # torch speaks of zip archives and pickles
         raise metrics.RunError(f"offline.pt is not a readable checkpoint ({type(e).__name__}): a partial copy?") from None
+    bad = module.non_finite_tensors(checkpoint.get("agent", {}))
+    if bad:  # its checks would print nan: refused, as the algorithm files refuse it
+        raise metrics.RunError(f"offline.pt: {len(bad)} of the agent's tensors hold NaN or inf ({', '.join(bad[:3])}): "
+                               "a diverged or damaged checkpoint")
     arch = checkpoint["architecture"]
     make = getattr(module, "make_iql_agent", None) or module.make_agent
     agent = make(args, arch["obs_dim"], arch["act_dim"], torch.device("cpu"))

@@ -71,3 +71,12 @@ def test_a_directory_without_an_offline_checkpoint_is_refused_in_one_line(tmp_pa
     (tmp_path / "offline.pt").write_bytes(b"PK\x03\x04 cut short")
     with pytest.raises(SystemExit, match="offline.pt is not a readable checkpoint"):
         offline_checks.main([str(tmp_path)])
+
+
+def test_an_offline_checkpoint_with_nan_weights_is_refused(tmp_path, pointmaze_data):
+    import cql
+
+    run_dir = cql.main(tiny_args(cql, tmp_path, "off", online_steps=0))
+    rewrite_offline(run_dir, lambda state: next(iter(state["critic"].values())).view(-1)[0].fill_(float("nan")))
+    with pytest.raises(SystemExit, match=r"offline.pt: 1 of the agent's tensors hold NaN or inf \(critic\."):
+        offline_checks.main([str(run_dir)])
