@@ -739,42 +739,37 @@ def main(args: Args) -> Path:
 
 
 # ---- run bookkeeping ----
-# Not the method: nothing below is read to follow it, and it is the same, byte for byte, in every file that has it,
-# except what algos/README.md lists as a file's own. What main calls to check the flags, load the task's data and envs
-# (a bad one refused in one line), compile the update, start or resume the run, evaluate, save and stop safely (Run:
-# its calls are main's run.updated, run.log, run.evaluate, run.safe_point, run.save): refusals, --resume, the run
-# directory and its lock, signals, atomic writes, checkpoints, the finite guard, the diagnostics and the logger
-# (Python looks names up when main runs, so main may call them here). First the imports only they use.
-import csv  # noqa: E402
-import ctypes  # noqa: E402
-import fcntl  # noqa: E402
-import io  # noqa: E402
-import json  # noqa: E402
-import re  # noqa: E402
-import signal  # noqa: E402
-import time  # noqa: E402
-import typing  # noqa: E402
-import zipfile  # noqa: E402
+# Not the method, and byte for byte the same in every file that has it (algos/README.md lists each file's own): the
+# checks of the flags, the data and envs, the run directory, resume, checkpoints, signals and logging that main reaches
+# through a few calls and Run (Python looks names up when main runs). Their imports:
+import csv, ctypes, fcntl, io, json, re, signal, time, typing, zipfile  # noqa: E401, E402
 from typing import NoReturn  # noqa: E402
 
 import tyro  # noqa: E402
 
-# Checkpoints are loaded weights_only (tensors and plain values); those of earlier versions hold torch.__version__
-# itself, a str subclass, which is as safe.
-torch.serialization.add_safe_globals([torch.torch_version.TorchVersion])
-DOMAIN_TESTS = {  # domain (on each numeric flag's type): (test of one value, what the refusal says is allowed)
+torch.serialization.add_safe_globals([torch.torch_version.TorchVersion])  # in older checkpoints; a str, as safe
+DOMAIN_TESTS = {  # a numeric flag's domain, written on its type in Args: (test of one value, what a refusal says)
     "int >= 2": (lambda v: v >= 2, "a whole number >= 2"), "int >= 1": (lambda v: v >= 1, "a whole number >= 1"),
     "int >= 0": (lambda v: v >= 0, "a whole number >= 0"),
-    "> 0": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+    "int in [0, 2^32)": (lambda v: 0 <= v < 2**32, "a whole number in [0, 2^32)"),
+    "> 0": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"), "finite": (math.isfinite, "a finite number"),
     ">= 0": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
-    "in [0, 1]": (lambda v: 0 <= v <= 1, "in [0, 1]"),
-    "in (0, 1]": (lambda v: 0 < v <= 1, "in (0, 1]"), "in (0, 1)": (lambda v: 0 < v < 1, "in (0, 1)"),
-    "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)"), "finite": (math.isfinite, "a finite number"),
-    "int in [0, 2^32)": (lambda v: 0 <= v < 2**32, "a whole number in [0, 2^32)")}
+    "in [0, 1]": (lambda v: 0 <= v <= 1, "in [0, 1]"), "in (0, 1]": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    "in (0, 1)": (lambda v: 0 < v < 1, "in (0, 1)"), "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)")}
+RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every", "log_every", "track",
+                "wandb_project"}  # what --resume may change (the rest is the run: in config.json and checkpoint.pt)
+ALGO_FILES = ("cql", "anchor", "calql", "wsrl", "porl", "iql", "sac")
+RETIRED_FLAGS = ("overwrite",)  # in the config.json of runs of earlier versions, ignored on --resume
+LOCK_FILE = "run.lock"  # flock-ed by the process writing the run directory, for as long as it lives
+HELD_LOCKS: dict[Path, object] = {}  # run directory -> its open lock file, held by this process
+
+
+class NonFiniteLoss(RuntimeError):
+    """A loss went NaN or inf: the run stops, saving nothing it trained after it."""
 
 
 def refuse(message: str) -> NoReturn:
-    """Bad input: one line on stderr, exit status 2 as tyro's; the SystemExit carries the message for a caller."""
+    """Bad input: one line on stderr and exit status 2, as tyro's; the SystemExit carries the message."""
     print(f"error: {message}", file=sys.stderr)
     refusal = SystemExit(message)
     refusal.code = 2
@@ -787,28 +782,21 @@ def flag_domains() -> dict[str, str]:
         if typing.get_origin(hint) is Annotated:
             return hint.__metadata__[0]
         return next((d for d in map(domain, typing.get_args(hint)) if d), None)
-
     return {name: d for name, hint in typing.get_type_hints(Args, include_extras=True).items() if (d := domain(hint))}
 
 
 def check_domains(args: Args) -> None:
-    """Every numeric flag inside its domain (each value of a tuple, and a tuple not empty: a network of no
-    hidden layer is not one of the thesis's), or a one-line refusal."""
+    """Every numeric flag in its domain (each value of a tuple, which is not empty), the maze cells free ones."""
     for name, domain in flag_domains().items():
         value, flag, (test, allowed) = getattr(args, name), f"--{name.replace('_', '-')}", DOMAIN_TESTS[domain]
         if value == ():
             refuse(f"{flag}: needs at least one value")
-        values = value if isinstance(value, tuple) else () if value is None else (value,)
-        if not all(test(v) for v in values):
+        if not all(map(test, value if isinstance(value, tuple) else () if value is None else (value,))):
             refuse(f"{flag} {' '.join(map(str, value)) if isinstance(value, tuple) else value}: must be {allowed}")
-    maze = data.get_task(args.env).maze  # a maze cell's domain: the free cells of the task's maze
-    if args.maze_start or args.maze_goal:
-        if not maze:
-            refuse(f"--maze-start / --maze-goal: task {args.env!r} has no maze (they apply to pointmaze and antmaze)")
-        try:
-            data.with_start_and_goal(maze, args.maze_start, args.maze_goal)
-        except ValueError as e:
-            refuse(f"--maze-start / --maze-goal: {e}")
+    try:
+        data.check_maze_cells(args.env, args.maze_start, args.maze_goal)
+    except ValueError as e:
+        refuse(f"--maze-start / --maze-goal: {e}")
 
 
 def check_flags(args: Args) -> None:
@@ -822,51 +810,39 @@ def check_flags(args: Args) -> None:
                "update would run (updates start once the online buffer holds a batch)")
 
 
-RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every", "log_every", "track", "wandb_project"}
-
-
 def resolve_args(argv: list[str] | None = None) -> Args:
-    """Parse flags over the preset of --env, so that --help shows the values in force."""
+    """The flags over the preset of --env (so --help shows the values in force); with --resume, over the run's
+    config.json, parsed as flags so that tyro checks a hand edit too; only RESUME_FLAGS may differ from it."""
     argv = sys.argv[1:] if argv is None else list(argv)
     envs = [a[6:] if a.startswith("--env=") else argv[k + 1] for k, a in enumerate(argv)
             if a.startswith("--env=") or (a == "--env" and k + 1 < len(argv))]
-    env = envs[-1] if envs else Args.env  # the last one, as tyro takes it
-    if env not in data.TASKS:
-        refuse(data.unknown_task(env))
-    args = absolute_paths(parse_flags(argv, preset(env)))
-    if args.resume:  # an interrupted run continues with the settings it started with
-        config = run_config(Path(args.resume))
-        if config is None:
-            refuse(f"--resume {args.resume}: no config.json there that a run of algos/ wrote (a JSON object with the keys "
-                   f"{', '.join(RUN_KEYS)}), so it is not a run directory")
-        made_by = config.pop("algo")
-        for retired in RETIRED_FLAGS:
-            config.pop(retired, None)
-        if made_by != ALGO:  # another file's run: its settings and checkpoint are that file's
-            refuse(f"--resume {args.resume}: a run directory of {made_by}.py, not of {ALGO}.py: continue it "
-                   f"with python algos/{made_by}.py --resume {args.resume}")
-        unknown = sorted(set(config) - {f.name for f in dataclasses.fields(Args)})
-        if unknown:
-            refuse(f"--resume {args.resume}: its config.json has flags this {ALGO}.py does not know "
-                   f"({', '.join(unknown)}): written by another version")
-        named = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}  # --x-y[=v], --no-x-y
-        passed = {n[3:] if n.startswith("no_") and n not in Args.__dataclass_fields__ else n for n in named}
-        # config.json parsed as the flags it records, so that tyro checks every value's type (a hand edit included);
-        # a flag not passed keeps the run's value (its --threads too: another thread count is not bitwise)
-        saved = parse_flags(config_flags(config), preset(config.get("env", env)), f"--resume {args.resume}: its config.json")
-        resumed = dataclasses.replace(saved, **{k: getattr(args, k) for k in RESUME_FLAGS & passed})  # --resume too
-        changed = [k for k in sorted(passed - RESUME_FLAGS) if getattr(args, k) != getattr(resumed, k)]
-        if changed:
-            refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so "
-                   + ", ".join(f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {getattr(resumed, k)})"
-                               for k in changed)
-                   + " cannot apply; start a new run with a fresh --run-dir (--help: what --resume takes)")
-        args = resumed
-    return args
+    if (envs or [Args.env])[-1] not in data.TASKS:  # the last one, as tyro takes it
+        refuse(data.unknown_task(envs[-1]))
+    args = absolute_paths(parse_flags(argv, preset((envs or [Args.env])[-1])))
+    if not args.resume:
+        return args
+    try:
+        config = json.loads((Path(args.resume) / "config.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        config = None
+    if not (isinstance(config, dict) and config.get("algo") == ALGO and str(config.get("env")) in data.TASKS):
+        other = config.get("algo") if isinstance(config, dict) and config.get("algo") in ALGO_FILES else None
+        refuse(f"--resume {args.resume}: no config.json there that a run of {ALGO}.py wrote" + (
+            f" (a run of {other}.py: continue it with python algos/{other}.py --resume {args.resume})" if other else ""))
+    config = {k: v for k, v in config.items() if k not in ("algo", *RETIRED_FLAGS)}
+    saved = absolute_paths(parse_flags(config_flags(config), preset(config["env"]),
+                                       f"--resume {args.resume}: its config.json"))
+    resumed = absolute_paths(parse_flags(argv, saved))  # the flags passed now, over the run's
+    changed = [f"--{k.replace('_', '-')} {getattr(resumed, k)} (the run's: {getattr(saved, k)})"
+               for k in sorted(set(config) - RESUME_FLAGS) if getattr(resumed, k) != getattr(saved, k)]
+    if changed:
+        refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so {', '.join(changed)} "
+               "cannot apply; start a new run with a fresh --run-dir (--help: what --resume takes)")
+    return resumed
 
 
 def config_flags(config: dict) -> list[str]:
-    """A run's config.json as the command line that gives its settings (None as tyro's "None")."""
+    """A run's settings as the command line that gives them (None as tyro's "None")."""
     argv = []
     for name, value in config.items():
         flag = f"--{name.replace('_', '-')}"
@@ -878,8 +854,7 @@ def config_flags(config: dict) -> list[str]:
 
 
 def parse_flags(argv: list[str], default: Args, where: str = "") -> Args:
-    """tyro's parse over the task's preset: a flag it cannot parse gets tyro's own message (its "Perhaps you meant"
-    included) and exit status 2; where: what was parsed, said below that message, when it is not the command line."""
+    """tyro's parse, a bad flag getting tyro's own message; where: what was parsed, when not the command line."""
     try:
         return tyro.cli(Args, default=default, args=argv, description=__doc__)
     except SystemExit as parse_error:
@@ -889,9 +864,8 @@ def parse_flags(argv: list[str], default: Args, where: str = "") -> Args:
 
 
 def absolute_paths(args: Args) -> Args:
-    """--dataset files and --load-offline made absolute (not a Minari id): a --resume from another folder finds them."""
-    paths = {}
-    dataset = getattr(args, "dataset", None)
+    """--dataset files and --load-offline made absolute (not a Minari id): a --resume from elsewhere finds them."""
+    paths, dataset = {}, getattr(args, "dataset", None)
     if dataset and (dataset.endswith((".hdf5", ".h5", ".npy")) or ".npy," in dataset):
         paths["dataset"] = ",".join(os.path.abspath(part) for part in dataset.split(","))
     if getattr(args, "load_offline", None):
@@ -900,63 +874,28 @@ def absolute_paths(args: Args) -> Args:
 
 
 def torch_device(args: Args) -> torch.device:
-    """--device (auto: cuda when there is one), with torch's CPU threads set from --threads and glibc's malloc
-    keeping what an update frees."""
+    """--device (auto: cuda when there is one); torch's CPU threads from --threads; glibc keeping freed memory."""
     keep_freed_memory()
     # torch may count more threads than the cores this process can use
     torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
     threads, cores = torch.get_num_threads(), os.cpu_count() or 1
-    if threads > 1 and os.environ.get("OMP_WAIT_POLICY", "").upper() == "ACTIVE":
-        busy = busy_cores()
-        if busy > cores - threads + 0.5:  # fewer free cores than this run's spinning threads
-            print(f"[{ALGO}] warning: other processes keep {busy:.1f} of the {cores} cores busy, and this run's "
-                  f"{threads} threads spin when idle (OMP_WAIT_POLICY=ACTIVE): runs sharing cores slow each other "
-                  "down 20x or more; give each --threads C/R, or set OMP_WAIT_POLICY=PASSIVE", flush=True)
-    try:
-        device = torch.device(args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
-    except RuntimeError:
-        refuse(f"--device {args.device}: not a torch device (auto, cpu, cuda, cuda:N)")
-    if device.type not in ("cpu", "cuda"):
-        refuse(f"--device {args.device}: this project runs on cpu or cuda (auto, cpu, cuda, cuda:N)")
-    if device.type == "cuda" and not torch.cuda.is_available():
+    spinning = threads > 1 and os.environ.get("OMP_WAIT_POLICY", "").upper() == "ACTIVE"
+    if spinning and (busy := busy_cores()) > cores - threads + 0.5:  # fewer idle cores than this run's threads
+        print(f"[{ALGO}] warning: other processes keep {busy:.1f} of the {cores} cores busy, and this run's {threads} "
+              "threads spin when idle (OMP_WAIT_POLICY=ACTIVE): runs sharing cores slow each other down 20x or more; "
+              "give each --threads C/R, or set OMP_WAIT_POLICY=PASSIVE", flush=True)
+    name = args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu"
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", name):
+        refuse(f"--device {args.device}: not a torch device this project runs on (auto, cpu, cuda, cuda:N)")
+    if name != "cpu" and not torch.cuda.is_available():
         refuse(f"--device {args.device}: this machine has no CUDA device torch can use; pass --device cpu (or auto)")
-    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+    if name != "cpu" and (torch.device(name).index or 0) >= torch.cuda.device_count():
         refuse(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s), numbered from 0")
-    return device
-
-
-def keep_freed_memory() -> None:
-    """Let glibc's malloc keep the memory the update frees for the next update. By default it hands large blocks back
-    to the OS, and each update faults their pages in again: thousands of page faults per update, 3-20 % of an eager
-    update's time on a CPU (tests/README.md, "Page faults"). The numbers stay the same: torch aligns every tensor
-    alike."""
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to set
-        return
-    # M_MMAP_THRESHOLD (-3): no block under 1 GiB gets its own mmap (older glibc caps it at 32 MiB); M_TRIM_THRESHOLD
-    # (-1) 1 GiB: freed memory stays in the heap; M_TOP_PAD (-2) 64 MiB: the heap grows in large steps
-    if not mallopt(-3, 1 << 30):
-        mallopt(-3, 32 << 20)
-    mallopt(-1, 1 << 30)
-    mallopt(-2, 64 << 20)
-
-
-def compiled(update: typing.Callable, args: Args) -> typing.Callable:
-    """update under torch.compile with --compile (its mode --compile-mode), else update itself."""
-    if not args.compile:
-        return update
-    # Let the backward recompute cheap pointwise results (a ReLU's output and mask) from what it keeps: by default
-    # the forward saves a ReLU's mask as bools, a slow path in Inductor's CPU code, and the compiled update ran at
-    # eager's speed; so it runs 1.2-1.8x eager on a CPU (tests/README.md, "Compile, measured again")
-    import torch._functorch.config as partitioner  # AOTAutograd's settings (loaded with torch.compile)
-    partitioner.ban_recompute_materialized_backward = False
-    partitioner.ban_recompute_used_far_apart = False
-    return torch.compile(update, mode=args.compile_mode)
+    return torch.device(name)
 
 
 def busy_cores(seconds: float = 0.2) -> float:
-    """How many cores the machine's other processes keep busy, over a moment (Linux's /proc/stat; 0 elsewhere)."""
+    """How many cores the machine's other processes keep busy over a moment (Linux's /proc/stat; 0 elsewhere)."""
     def jiffies() -> tuple[int, int]:  # (all, busy): user nice system idle iowait irq softirq steal
         fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
         return sum(fields), fields[0] + fields[1] + fields[2] + fields[5] + fields[6]
@@ -967,14 +906,36 @@ def busy_cores(seconds: float = 0.2) -> float:
     return (os.cpu_count() or 1) * (after[1] - before[1]) / max(after[0] - before[0], 1)
 
 
-class NonFiniteLoss(RuntimeError):
-    pass
+def keep_freed_memory() -> None:
+    """glibc's malloc keeps what an update frees for the next one, not handing large blocks back to the OS to fault
+    in again: 3-20 % of an eager CPU update (tests/README.md, "Page faults"). The numbers stay the same."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to set
+        return
+    # M_MMAP_THRESHOLD (-3): no own mmap under 1 GiB (older glibc caps it at 32 MiB); M_TRIM_THRESHOLD (-1): freed
+    # memory stays in the heap; M_TOP_PAD (-2): the heap grows 64 MiB at a time
+    if not mallopt(-3, 1 << 30):
+        mallopt(-3, 32 << 20)
+    mallopt(-1, 1 << 30)
+    mallopt(-2, 64 << 20)
+
+
+def compiled(update: typing.Callable, args: Args) -> typing.Callable:
+    """update under torch.compile with --compile (mode --compile-mode), else update itself."""
+    if not args.compile:
+        return update
+    # the backward recomputes a ReLU's output and mask rather than load the mask saved as bools, a slow path of
+    # Inductor's CPU code: 1.2-1.8x eager on a CPU, not eager's speed (tests/README.md, "Compile, measured again")
+    import torch._functorch.config as partitioner  # AOTAutograd's settings (loaded with torch.compile)
+    partitioner.ban_recompute_materialized_backward = False
+    partitioner.ban_recompute_used_far_apart = False
+    return torch.compile(update, mode=args.compile_mode)
 
 
 def write_atomic(content: bytes | str | dict, path: Path) -> None:
-    """Written to a temporary file renamed over path: a kill or a full disk ("No space left on device") leaves the
-    last complete file and nothing partial. A dict is torch.save-d through memory first, so that a full disk is the
-    OS's own error (torch's zip writer reports it as an offset mismatch)."""
+    """A temporary file renamed over path: a kill or a full disk leaves the last complete file. A dict is torch.save-d
+    through memory, so that a full disk is the OS's own "No space left on device"."""
     if isinstance(content, dict):
         buffer = io.BytesIO()
         torch.save(content, buffer)
@@ -996,53 +957,30 @@ def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
     write_atomic(text.getvalue(), path)
 
 
-LOCK_FILE = "run.lock"  # flock-ed by the process writing the run directory, for as long as it lives
-RUN_KEYS = ("algo", "env", "seed", "run_dir", "resume", "device", "threads")  # in every run's config.json
-RETIRED_FLAGS = ("overwrite",)  # in the config.json of runs of earlier versions, ignored on --resume
-ALGO_FILES = ("cql", "anchor", "calql", "wsrl", "porl", "iql", "sac")
-HELD_LOCKS: dict[Path, object] = {}  # run directory -> its open lock file, held by this process
-
-
-def run_config(run_dir: Path) -> dict | None:
-    """The run's config.json when it is one that a run of algos/ wrote (a JSON object with every key a run writes and
-    one of the seven files as its algo), else None: a folder that cannot be shown to be a run is not called one."""
-    try:
-        config = json.loads((run_dir / "config.json").read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return None
-    ok = isinstance(config, dict) and all(k in config for k in RUN_KEYS) and config["algo"] in ALGO_FILES
-    return config if ok else None
-
-
 def check_run_dir(args: Args) -> Path:
-    """The run directory (--resume, --run-dir, or a new one under runs/), checked before anything loads: a --run-dir
-    that already holds files (another run's, or the user's own) is refused in one line; --resume continues a run
-    there. A run never deletes anything: to start one again, remove its folder (rm -r)."""
-    default = f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}-{os.getpid()}"  # two in one second differ
-    run_dir = Path(args.resume or args.run_dir or default)
+    """The run directory (--resume, --run-dir or a new one under runs/), checked before anything loads: a live run's
+    refused, and a --run-dir holding files (a run never deletes anything: rm -r it to start again)."""
+    run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}-"
+                   f"{os.getpid()}")  # two started in one second differ
     if any(len(part.encode()) > 255 for part in run_dir.parts):
         refuse(f"--run-dir {str(run_dir)[:60]}...: holds a name of over 255 bytes, which no file system takes")
-    if run_dir.is_dir():
-        lock_run_dir(run_dir, hold=False)  # another process writing there is refused now, not after the data load
+    if (run_dir / LOCK_FILE).exists():
+        lock_run_dir(run_dir)  # another process writing there is refused now, not after the data load
     held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if run_dir.is_dir() else []
     if held and not args.resume:
         refuse(f"--run-dir {run_dir} holds files already ({', '.join(held[:3])}{' ...' if len(held) > 3 else ''}): "
                f"continue its run with --resume {run_dir}, or pass a fresh --run-dir (a run never deletes anything: "
                "rm -r it to start again)")
-    if args.resume and "checkpoint.pt" not in held and {"final.pt", "offline.pt"} & set(held):
-        # a finished run whose checkpoint.pt was deleted (it holds the online buffer) is not trained again over its files
-        refuse(f"--resume {run_dir}: no checkpoint.pt to continue from, but the run's results are there "
-               f"({', '.join(sorted({'final.pt', 'offline.pt'} & set(held)))}): --resume never starts a run again over "
-               "them; to train it again, remove the folder (rm -r) and start it anew")
+    if args.resume and "checkpoint.pt" not in held and (results := sorted({"final.pt", "offline.pt"} & set(held))):
+        refuse(f"--resume {run_dir}: no checkpoint.pt to continue from, but the run's results are there ("
+               f"{', '.join(results)}): --resume never starts a run again over them; rm -r the folder to train it anew")
     return run_dir
 
 
-def lock_run_dir(run_dir: Path, hold: bool = True) -> None:
-    """Makes the run directory and holds its lock (fcntl.flock on run.lock) for the rest of this process's life, so
-    that a second process on the same run (the same command twice, a sweep relaunched beside an orphan) is refused;
-    hold=False only looks (before anything loads) and lets go."""
-    key = run_dir.resolve()
-    if key in HELD_LOCKS or not (hold or (run_dir / LOCK_FILE).exists()):  # held here already; nothing to peek at
+def lock_run_dir(run_dir: Path) -> None:
+    """Makes the run directory and holds its lock (flock on run.lock) while this process lives: a second process on
+    the run (the same command twice, a sweep relaunched beside an orphan) is refused."""
+    if run_dir.resolve() in HELD_LOCKS:
         return
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -1053,48 +991,26 @@ def lock_run_dir(run_dir: Path, hold: bool = True) -> None:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         lock.seek(0)
-        holder = lock.read().strip() or "?"
-        lock.close()
-        refuse(f"{run_dir} is being written by another process (pid {holder}): wait for it or stop it, then "
-               f"--resume {run_dir}")
-    if not hold:
-        lock.close()
-        return
-    lock.seek(0)
-    lock.truncate()
+        refuse(f"{run_dir} is being written by another process (pid {lock.read().strip() or '?'}): wait for it or "
+               f"stop it, then --resume {run_dir}")
+    lock.truncate(0)
     lock.write(f"{os.getpid()}\n")
     lock.flush()
-    HELD_LOCKS[key] = lock
-
-
-def start_fresh(args: Args, run_dir: Path) -> None:
-    """A new run's directory, under its lock: empty (one started since check_run_dir looked is refused; a run never
-    deletes anything), then its config.json."""
-    held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE)
-    if held:
-        refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
-    write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
-
-
-def lengthen(args: Args, run_dir: Path, state: dict) -> None:
-    """--resume with --online-steps: an unfinished run continues to the new length (config.json says so), as if it
-    had started with it (a finished run says so, and stays as it is); a length below the step reached is refused."""
-    config = json.loads((run_dir / "config.json").read_text())
-    if config["online_steps"] == args.online_steps or state.get("finished"):
-        return
-    reached = state["step"] if state["phase"] != "offline" else 0
-    if args.online_steps < reached:
-        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
-    write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
-    print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
+    HELD_LOCKS[run_dir.resolve()] = lock
 
 
 def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
-    """What an offline checkpoint must share with the run that loads it."""
+    """What a checkpoint must share with the run that loads it."""
     return {"env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "num_critics": args.num_critics,
             "critic_hidden": list(args.critic_hidden), "actor_hidden": list(args.actor_hidden),
             "critic_layernorm": args.critic_layernorm, "actor_layernorm": args.actor_layernorm,
             "std_parameterization": args.std_parameterization}
+
+
+def run_identity(args: Args) -> dict:
+    """The settings that make a run this one, as JSON holds them: checkpoint.pt records them for --resume to compare."""
+    skip = RESUME_FLAGS | {"run_dir", *RETIRED_FLAGS}
+    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in skip}))
 
 
 def agent_state(agent: Agent) -> dict:
@@ -1105,29 +1021,27 @@ def agent_state(agent: Agent) -> dict:
 
 
 def load_agent_state(agent: Agent, state: dict) -> None:
-    try:  # check_architecture compared the sizes; this catches a checkpoint of an older version, which records none
+    try:  # sizes were compared; this catches a checkpoint of an older version, which records none
         for k, m in agent.modules().items():
             m.load_state_dict(state[k])
         with torch.no_grad():
             agent.temperature_param.copy_(state["temperature_param"])
             agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
     except (KeyError, RuntimeError, ValueError) as e:
-        refuse(f"the checkpoint's networks do not fit this run's ({str(e).strip().splitlines()[0][:160]}): give one "
-               "written with these sizes (by this version), or start again")
+        refuse(f"the checkpoint's networks do not fit this run's ({str(e).strip().splitlines()[0][:160]})")
 
 
 def read_checkpoint(path: Path | str, flag: str) -> dict:
-    """A checkpoint read to the CPU, or a one-line refusal naming the file: missing; damaged (a member whose CRC is
-    wrong: a flipped bit is not trained on); not a torch archive; holding anything but tensors and plain values
-    (weights_only: unpickling an object could run code; checkpoints are passed around); NaN or inf weights."""
+    """A checkpoint read to the CPU, or a one-line refusal naming the file: missing; damaged (a member failing its
+    CRC); not a torch archive; holding more than tensors and plain values (weights_only: unpickling an object could
+    run code, and checkpoints are passed around); NaN or inf weights (a diverged run)."""
     if not Path(path).is_file():
         refuse(f"{flag} {path}: {'a folder, not a checkpoint file' if Path(path).is_dir() else 'no such file'}")
     try:
         with zipfile.ZipFile(path) as archive:
-            damaged = archive.testzip()  # the first member whose CRC does not match, or None
+            damaged = archive.testzip()  # the first member whose CRC does not match
         if damaged is not None:  # refuse() exits: not caught below
-            refuse(f"{flag} {path}: its member {damaged} fails its CRC check: damaged (a bad copy, a flipped bit); "
-                   "copy it again, or give an earlier one")
+            refuse(f"{flag} {path}: its member {damaged} fails its CRC check: damaged (a bad copy, a flipped bit)")
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch's own message, first line: a partial copy, another kind of file, ...
         unsafe = re.search(r"GLOBAL [\w.]+", str(e))  # what weights_only would not unpickle
@@ -1136,19 +1050,17 @@ def read_checkpoint(path: Path | str, flag: str) -> dict:
                f"not a checkpoint this torch can read ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"))
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("agent"), dict):
         refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
-    bad = non_finite_tensors(checkpoint["agent"])
-    if bad:
+    if bad := non_finite_tensors(checkpoint["agent"]):
         refuse(f"{flag} {path}: {len(bad)} of the agent's tensors hold NaN or inf ({', '.join(bad[:3])}"
                f"{' ...' if len(bad) > 3 else ''}): a diverged or damaged checkpoint; give an earlier one")
     return checkpoint
 
 
 def non_finite_tensors(tree, name: str = "") -> list[str]:
-    """The dotted names of the floating-point tensors in a nested state dict that hold a NaN or an inf."""
-    if isinstance(tree, dict):
-        return [bad for k, v in tree.items() for bad in non_finite_tensors(v, f"{name}.{k}" if name else str(k))]
-    if isinstance(tree, (list, tuple)):
-        return [bad for k, v in enumerate(tree) for bad in non_finite_tensors(v, f"{name}.{k}")]
+    """The dotted names of the floating-point tensors of a nested state dict that hold a NaN or an inf."""
+    if isinstance(tree, (dict, list, tuple)):
+        items = tree.items() if isinstance(tree, dict) else enumerate(tree)
+        return [bad for k, v in items for bad in non_finite_tensors(v, f"{name}.{k}" if name else str(k))]
     return [name] if torch.is_tensor(tree) and tree.is_floating_point() and not torch.isfinite(tree).all() else []
 
 
@@ -1157,44 +1069,30 @@ def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> d
     if not path:
         return None
     checkpoint = read_checkpoint(path, "--load-offline")
-    if "architecture" not in checkpoint:
-        refuse(f"--load-offline {path}: not an offline checkpoint of algos/ (no 'architecture' entry)")
-    if checkpoint.get("algo") not in starts_from:
-        made_by = f"{checkpoint['algo']}.py" if "algo" in checkpoint else "an algos/ file older than the 'algo' entry"
-        refuse(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining "
-               f"of {' or '.join(f'{a}.py' for a in starts_from)}: pass an offline.pt of one of them")
+    if "architecture" not in checkpoint or checkpoint.get("algo") not in starts_from:
+        made_by = f"{checkpoint['algo']}.py" if "algo" in checkpoint else "an older version of algos/"
+        refuse(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining of "
+               f"{' or '.join(f'{a}.py' for a in starts_from)}")
     return checkpoint
 
 
 def check_architecture(checkpoint: dict, path: Path | str, expected: dict, flag: str = "--load-offline") -> None:
-    """A checkpoint must share the architecture of the run (the task's dimensions included), and a --resume one be
-    this file's; said in one line. (A checkpoint.pt of a version that recorded neither is checked as it loads.)"""
+    """A checkpoint of the run's architecture (and of this file, for --resume), or a refusal (one of a version that
+    recorded neither is checked as it loads)."""
     made_by, saved = checkpoint.get("algo"), checkpoint.get("architecture")
     if flag == "--resume" and made_by not in (None, ALGO):
-        refuse(f"--resume: {path} is a checkpoint of {made_by}.py, not of {ALGO}.py (copied from another run?): "
-               f"continue that run with python algos/{made_by}.py, or start again")
+        refuse(f"--resume: {path} is a checkpoint of {made_by}.py, not of {ALGO}.py (copied from another run?)")
     mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items()
                   if saved is not None and saved.get(k) != v]
     if mismatches:
-        refuse(f"{flag} {path} does not fit this run: " + "; ".join(mismatches) + (
-            " (pass the matching --env / --num-critics / --critic-hidden / --actor-hidden / --[no-]critic-layernorm / "
-            "--[no-]actor-layernorm / --std-parameterization)" if flag == "--load-offline"
-            else " (was config.json edited, or the checkpoint copied from another run?)"))
-
-
-def run_identity(args: Args) -> dict:
-    """The settings that make a run this one (not what --resume may change, nor the folder's path), as JSON holds
-    them: checkpoint.pt records them, so that a checkpoint copied in from another run is refused."""
-    skip = RESUME_FLAGS | {"run_dir", *RETIRED_FLAGS}
-    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in skip}))
+        refuse(f"{flag} {path} does not fit this run: {'; '.join(mismatches)} " + ("(pass the matching flags)" if flag
+               == "--load-offline" else "(was config.json edited, or the checkpoint copied from another run?)"))
 
 
 def check_same_run(checkpoint: dict, path: Path, args: Args) -> None:
-    """--resume: checkpoint.pt must be the run's own (a checkpoint older than this check records no run: taken as
-    the folder's; a setting only one side knows is newer than the other and not compared)."""
-    saved, mine = checkpoint.get("run"), run_identity(args)
-    differ = [k for k in sorted(set(saved or {}) & set(mine)) if saved[k] != mine[k]]
-    if differ:
+    """--resume: checkpoint.pt is the run's own (an older one records no run; a setting one side lacks is skipped)."""
+    saved, mine = checkpoint.get("run") or {}, run_identity(args)
+    if differ := [k for k in sorted(set(saved) & set(mine)) if saved[k] != mine[k]]:
         refuse(f"--resume: {path} is another run's checkpoint than its folder's config.json says ("
                + "; ".join(f"{k}: checkpoint {saved[k]!r}, config.json {mine[k]!r}" for k in differ[:3])
                + "): copied from another run, or config.json edited? put that run's own files back, or start again")
@@ -1202,26 +1100,26 @@ def check_same_run(checkpoint: dict, path: Path, args: Args) -> None:
 
 def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                      offline_checkpoint: dict | None, expected: dict, device: torch.device) -> dict | None:
-    """The run's state at its start: an interrupted run's from its checkpoint.pt (--resume: the agent, the online
-    buffer and the random streams), else a fresh one, from the --load-offline agent when there is one. None when
-    the run had finished. The run directory is made (and locked) only now: a start refused on bad input leaves none
-    behind."""
+    """The run's state at its start: an interrupted run's from its checkpoint.pt (the agent, the online buffer, the
+    random streams), else a fresh one, from the --load-offline agent if any; None when the run had finished. The run
+    directory is made (and locked) only now: a start refused on bad input leaves none behind."""
     if offline_checkpoint is not None:
         check_architecture(offline_checkpoint, args.load_offline, expected)
     lock_run_dir(run_dir)
-    state = {"phase": "offline", "step": 0, "episode": 0, "eval_rows": []}
+    state = {"phase": "offline" if hasattr(args, "offline_steps") else "online", "step": 0, "episode": 0,
+             "eval_rows": []}  # sac.py has no offline phase
     checkpoint_path = run_dir / "checkpoint.pt"
     if args.resume and checkpoint_path.exists():
         checkpoint = read_checkpoint(checkpoint_path, "--resume")
         check_architecture(checkpoint, checkpoint_path, expected, "--resume")
         check_same_run(checkpoint, checkpoint_path, args)
-        lengthen(args, run_dir, checkpoint["state"])
+        state = checkpoint["state"]
+        lengthen(args, run_dir, state)
         load_agent_state(agent, checkpoint["agent"])
         online_buffer.load_state_dict(checkpoint["online_buffer"])
         torch.set_rng_state(checkpoint["torch_rng"])
         if device.type == "cuda":
             torch.cuda.set_rng_state(checkpoint["cuda_rng"], device)
-        state = checkpoint["state"]
         print(f"[{ALGO}] resumed from {checkpoint_path}: {state['phase']} step {state['step']}", flush=True)
     else:
         if args.resume:
@@ -1239,9 +1137,26 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     return state
 
 
+def start_fresh(args: Args, run_dir: Path) -> None:
+    """A new run's config.json, in a directory still empty under its lock (a run never deletes anything)."""
+    if held := sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE):
+        refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
+    write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
+
+
+def lengthen(args: Args, run_dir: Path, state: dict) -> None:
+    """--resume --online-steps: an unfinished run goes on to the new length as if it had started with it."""
+    config = json.loads((run_dir / "config.json").read_text())
+    if config["online_steps"] == args.online_steps or state.get("finished"):
+        return
+    if args.online_steps < (reached := state["step"] if state["phase"] != "offline" else 0):
+        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
+    write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
+    print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
+
+
 def load_offline_data(args: Args) -> data.OfflineData:
-    """The task's offline dataset (or --dataset), a missing or malformed one refused in one line that says how
-    to fix it."""
+    """The task's offline dataset (or --dataset); a missing or malformed one refused in one line saying how to fix it."""
     try:
         return data.load_dataset(args.env, args.dataset)
     except data.DatasetError as e:
@@ -1249,66 +1164,53 @@ def load_offline_data(args: Args) -> data.OfflineData:
 
 
 def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers); a bad --maze-start / --maze-goal refused
-    in one line."""
+    """The training env and the evaluation env (--eval-envs workers)."""
     maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
-    try:
-        workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
-        return (data.make_env(args.env, layout, train=True, **maze),
-                data.make_eval_env(args.env, layout, workers, **maze))
-    except ValueError as e:
-        refuse(f"--maze-start / --maze-goal: {e}")
+    workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
+    return data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(args.env, layout, workers, **maze)
 
 
 class Run:
-    """What main's loop calls of the bookkeeping: Run(...) starts the run or resumes it (state None: it had
-    finished), updated(...) after each update, log(...) at every step, evaluate(phase, step), safe_point(...)
-    where the run may stop, save(name) for the agent's files, end_offline() and finish(). It holds the run's state
-    (phase, step, episode, evaluations) and the logger; opened: what to close at the end or a stop (the envs).
-    Two guards:
-    - a non-finite loss stops the run without a host sync per update: updated() ORs each loss's non-finiteness
-      into flags on the device, check_finite() reads them (every --log-every steps and before anything is saved),
-      naming the loss and the steps it happened between, so nothing trained after it reaches a checkpoint;
-    - SIGTERM (Slurm's preemption, scancel), SIGUSR1 (sbatch --signal=USR1@120, before the time limit) and SIGINT
-      (Ctrl-C) are noted; the next safe point (offline: after the update; online: at the end of the episode, as an
-      environment's state is not saved) writes checkpoint.pt and exits with status 128 + the signal's number,
-      and --resume continues exactly where it stopped."""
+    """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished);
+    updated(...) after each update, log(...) at every step, evaluate(phase, step), safe_point(...) where it may stop,
+    save(name) for the agent's files, end_offline(), finish(). Two guards:
+    - a non-finite loss stops the run with no host sync per update: updated() ORs each loss's non-finiteness into
+      flags on the device, read every --log-every steps and before anything is saved;
+    - SIGTERM (Slurm's preemption), SIGUSR1 (sbatch --signal=USR1@120) and SIGINT (Ctrl-C) are noted; the next safe
+      point (offline: after an update; online: at an episode's end, as an env's state is not saved) writes
+      checkpoint.pt and exits with status 128 + the signal's number, and --resume goes on exactly from there."""
 
     def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                  offline_checkpoint: dict | None, device: torch.device, env: data.TaskEnv,
                  eval_env: data.TaskEnv | data.VectorEvalEnv):
-        expected = architecture(args, env.observation_dim, env.action_dim)  # what a checkpoint must share
-        self.args, self.run_dir, self.agent, self.online_buffer, self.expected = (args, run_dir, agent,
-                                                                                  online_buffer, expected)
+        self.args, self.run_dir, self.agent, self.online_buffer = args, run_dir, agent, online_buffer
         self.eval_env, self.device = eval_env, device
-        self.state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, expected, device)
+        self.expected = architecture(args, env.observation_dim, env.action_dim)  # what a checkpoint must share
+        self.state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, self.expected, device)
         if self.state is None:
             return
         self.logger = Logger(args, run_dir, self.state)
-        self.opened = (self.logger, env, eval_env)
+        self.opened = (self.logger, env, eval_env)  # closed at the end or a stop
         self.last_log, self.updates, self.losses = self.state["step"], 0, {}  # since the last --log-every line
-        self.flags: torch.Tensor | None = None  # [losses] bool, on the device: non-finite since the last check
-        self.loss_names, self.since = [], (self.state["phase"], self.state["step"])  # where flags were last read
-        self.received: int | None = None  # the signal to stop at
-        self.handlers = {}  # the handlers before the run's, put back at its end
-        for signum in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
-            self.handlers[signum] = signal.signal(signum, self.stop_requested)
+        self.flags, self.loss_names = None, []  # [losses] bool on the device: non-finite since the last check
+        self.since = (self.state["phase"], self.state["step"])  # where the flags were last read
+        self.received = None  # the signal to stop at
+        self.handlers = {s: signal.signal(s, self.stop_requested) for s in (signal.SIGTERM, signal.SIGUSR1,
+                                                                             signal.SIGINT)}
 
     def stop_requested(self, signum: int, frame) -> None:
-        """A signal to stop, acted on at the next safe point; a second Ctrl-C stops at once, with no checkpoint."""
+        """A signal to stop at the next safe point; a second Ctrl-C stops at once, with no checkpoint."""
         if signum == signal.SIGINT and self.received == signal.SIGINT:
             raise KeyboardInterrupt
         self.received = signum
 
     def evaluate(self, phase: str, step: int) -> None:
-        """One evaluation of the actor under --eval-starts (evaluations()): evals.csv, TensorBoard and stdout."""
         self.logger.eval(phase, step, *evaluations(self.args, self.agent.actor, self.eval_env, phase, step,
                                                    self.device))
 
     def save(self, name: str) -> None:
-        """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); any other name
-        (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. Nothing trained after
-        a non-finite loss is saved."""
+        """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); another name
+        (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. After a finite check."""
         state, agent, path = self.state, self.agent, self.run_dir / name
         state["train_time"] = self.logger.train_time()  # over every process of the run (Table C.2)
         self.check_finite(state["phase"], state["step"])
@@ -1316,13 +1218,14 @@ class Run:
         if name == "checkpoint.pt":
             device = self.online_buffer.columns["obs"].device
             write_atomic({"agent": agent_state(agent), "online_buffer": self.online_buffer.state_dict(),
-                          "torch_rng": torch.get_rng_state(), "state": state, "run": run_identity(self.args), **written_by,
-                          "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None}, path)
+                          "torch_rng": torch.get_rng_state(), "state": state, "run": run_identity(self.args),
+                          "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+                          **written_by}, path)
         else:
             write_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
 
     def updated(self, losses: dict[str, torch.Tensor], phase: str, step: int, count: int) -> None:
-        """count gradient steps ran, the last one's losses (their non-finiteness flagged without a host sync)."""
+        """count gradient steps ran; the last one's losses, their non-finiteness flagged with no host sync."""
         if list(losses) != self.loss_names:  # another update function's losses: settle the last ones first
             self.check_finite(phase, step)
             self.loss_names = list(losses)
@@ -1333,25 +1236,21 @@ class Run:
     def check_finite(self, phase: str, step: int) -> None:
         if self.flags is not None and bool(self.flags.any()):  # the host sync, once per check
             bad = [name for name, flag in zip(self.loss_names, self.flags.tolist()) if flag]
-            checkpoint = self.run_dir / "checkpoint.pt"
-            last = str(checkpoint) if checkpoint.exists() else "none yet"
+            last = self.run_dir / "checkpoint.pt"
             raise NonFiniteLoss(f"non-finite {', '.join(bad)} between {self.since[0]} step {self.since[1]} and {phase} "
-                                f"step {step}; stopped without saving what it trained. Last good checkpoint: {last} "
-                                f"(continue with --resume {self.run_dir})")
+                                f"step {step}; stopped without saving what it trained. Last good checkpoint: "
+                                f"{last if last.exists() else 'none yet'} (continue with --resume {self.run_dir})")
         self.flags, self.since = None, (phase, step)
 
     def log(self, phase: str, step: int, updates_left: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
-        """Every --log-every steps (and at the offline phase's end): the finite check, the last update's losses
-        and the diagnostics in TensorBoard, the progress line; in between, a progress line on stdout every 30 s
-        (the first within 15 s). updates_left: gradient steps still to run, for the ETA."""
-        args = self.args
-        total = args.offline_steps if phase == "offline" else args.online_steps
+        """Every --log-every steps (and at the offline phase's end): the finite check, the losses and diagnostics to
+        TensorBoard, the progress line; in between, a line every 30 s. updates_left: for the ETA."""
+        total = self.args.offline_steps if phase == "offline" else self.args.online_steps
         env_steps = step - self.last_log if phase == "online" else 0
-        if step % args.log_every == 0 or (phase == "offline" and step == total):
+        if step % self.args.log_every == 0 or (phase == "offline" and step == total):
             self.check_finite(phase, step)
             if self.updates:
-                extra = diagnostics.log(step) if diagnostics else {}
-                self.logger.scalars({**self.losses, **extra}, step)
+                self.logger.scalars({**self.losses, **(diagnostics.log(step) if diagnostics else {})}, step)
             self.logger.progress(phase, step, total, self.updates, env_steps, updates_left)
             self.last_log, self.updates = step, 0
         else:
@@ -1359,7 +1258,7 @@ class Run:
 
     def safe_point(self, phase: str, step: int) -> None:
         """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple),
-        and the stop, if a signal came: checkpoint.pt, then the exit."""
+        and the stop if a signal came: checkpoint.pt, then the exit."""
         every, state = self.args.checkpoint_every, self.state
         if phase == "offline" and step % every == 0 and step < self.args.offline_steps:
             self.save("checkpoint.pt")
@@ -1381,38 +1280,34 @@ class Run:
         self.last_log, self.updates = 0, 0
 
     def finish(self) -> None:
-        """final.pt, checkpoint.pt marked finished (a --resume then has nothing to do), everything closed."""
+        """final.pt, and checkpoint.pt marked finished (a --resume then has nothing to do)."""
         self.save("final.pt")
         self.state["finished"] = True
         self.save("checkpoint.pt")
         self.close()
 
-    def close(self) -> None:  # the logger and the envs closed, the signal handlers before the run's back
+    def close(self) -> None:
         for opened in self.opened:
             opened.close()
-        for signum, handler in self.handlers.items():
+        for signum, handler in self.handlers.items():  # the handlers from before the run
             signal.signal(signum, handler)
         self.handlers = {}
 
 
 class CriticDiagnostics:
-    """--diagnostics (thesis §3.3), online: what only the loop can see, the Q-update volatility (Q on an update's own
-    batch before and after its critic step(s)), every --log-every steps in TensorBoard and diagnostics.csv; and actor
-    + critic snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift afterwards.
-
-    Volatility_t = sqrt(m_t / (1 - beta^t)), m_t = beta m_(t-1) + (1 - beta) mean_batch (Q_(t+1) - Q_t)^2 with
-    beta 0.9, Q the ensemble mean. No random draws and no host sync per update: a run's numbers are the same with
-    and without it.
-    """
+    """--diagnostics (thesis §3.3), online: what only the loop sees, the Q-update volatility (the ensemble-mean Q on
+    an update's own batch before and after it) every --log-every steps to TensorBoard and diagnostics.csv; and actor
+    and critic snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift afterwards.
+    Volatility_t = sqrt(m_t / (1 - beta^t)), m_t = beta m_(t-1) + (1 - beta) mean_batch (Q_(t+1) - Q_t)^2, beta 0.9.
+    No random draw and no host sync per update: a run's numbers are the same with and without it."""
 
     BETA = 0.9
 
     def __init__(self, args: Args, run_dir: Path, state: dict, device: torch.device):
-        self.args, self.run_dir, self.state = args, run_dir, state
-        state.setdefault("volatility_ema", torch.zeros(()))  # kept in the run's state, so that it resumes
+        self.args, self.run_dir, self.state = args, run_dir, state  # kept in the run's state, so that it resumes
+        state["volatility_ema"] = state.get("volatility_ema", torch.zeros(())).to(device)
         state.setdefault("volatility_updates", 0)
         state.setdefault("diagnostics_rows", [])  # rewritten whole, as evals.csv: a resume repeats no row
-        state["volatility_ema"] = state["volatility_ema"].to(device)
 
     @torch.no_grad()
     def before(self, agent: Agent, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -1425,13 +1320,13 @@ class CriticDiagnostics:
         self.state["volatility_updates"] += 1
 
     def log(self, step: int) -> dict[str, float]:
-        """The volatility now, as a row of diagnostics.csv and as a scalar for the logger (none before an update)."""
+        """The volatility now: a row of diagnostics.csv, and a scalar for the logger (none before an update)."""
         updates, rows = self.state["volatility_updates"], self.state["diagnostics_rows"]
         if not updates:
             return {}
         volatility = float((self.state["volatility_ema"] / (1 - self.BETA ** updates)).sqrt())
         rows.append({"step": step, "q_volatility": volatility})
-        write_csv(self.run_dir / "diagnostics.csv", list(dict.fromkeys(k for row in rows for k in row)), rows)
+        write_csv(self.run_dir / "diagnostics.csv", ["step", "q_volatility"], rows)
         return {"diagnostics/q_volatility": volatility}
 
     def snapshot(self, agent: Agent, step: int) -> None:
@@ -1444,8 +1339,8 @@ class CriticDiagnostics:
 
 def critic_shift_and_diagnostics(args: Args, agent: Agent, run_dir: Path, state: dict, act_dim: int,
                                  device: torch.device) -> tuple[tuple | None, CriticDiagnostics | None]:
-    """Eq. 3.5's penalty terms, (Q_off frozen, the fixed actions) with --critic-shift-alpha > 0 (else None), and the
-    --diagnostics logger (else None)."""
+    """Eq. 3.5's penalty terms (Q_off frozen, the fixed actions) with --critic-shift-alpha > 0, and the --diagnostics
+    logger; None for each that is off."""
     critic_shift = None
     if args.critic_shift_alpha > 0:
         critic_shift = (frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device),
@@ -1464,22 +1359,19 @@ def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch
 
 
 class Logger:
-    """TensorBoard (and W&B with --track), evals.csv and a progress line with throughput and ETA: every --log-every
-    steps, and in between on stdout alone when those are far apart in seconds (one at least every 30 s), so that a
-    slow run is told from a hung one."""
+    """TensorBoard (and W&B with --track), evals.csv and the progress line with its throughput and ETA."""
 
-    LINE_EVERY_S = 30.0
+    LINE_EVERY_S = 30.0  # a progress line at least this often, so that a slow run is told from a hung one
 
     def __init__(self, args: Args, run_dir: Path, state: dict):
         from torch.utils.tensorboard import SummaryWriter
 
         self.wandb = None
-        if args.track:  # before the writer, so that W&B mirrors every TensorBoard scalar (sync_tensorboard)
+        if args.track:  # before the writer, so that W&B mirrors every TensorBoard scalar
             import wandb  # pip install wandb
             self.wandb = wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args),
                                     dir=str(run_dir), resume="allow", id=run_dir.name, sync_tensorboard=True)
-        self.run_dir = run_dir
-        self.writer = SummaryWriter(str(run_dir))
+        self.run_dir, self.writer = run_dir, SummaryWriter(str(run_dir))
         if not args.resume:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                 f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
@@ -1487,20 +1379,18 @@ class Logger:
         self.eval_fields = ["phase", "step", "success_rate", "return", *fresh, "wall_time", "train_time"]
         self.eval_rows = state["eval_rows"]
         write_csv(run_dir / "evals.csv", self.eval_fields, self.eval_rows)
-        self.clock = self.log_clock = self.started = time.time()  # of the last line, and of the last --log-every one
+        self.clock = self.log_clock = self.started = time.time()  # of the last line, of the last --log-every one
         self.line_counts = (0, 0)  # (updates, env steps) since the --log-every line, at the last line
         self.trained_before = state.get("train_time", 0.0)  # by the processes before this one (--resume)
-        self.env_step_cost: float | None = None  # seconds per env step (evaluations included), measured
-        self.update_cost: float | None = None  # seconds per gradient step, measured
+        self.costs = {"env_step": None, "update": None}  # seconds each, measured
 
     def train_time(self) -> float:
         """Seconds this run has trained (evaluations included), summed over its processes: a stop is not counted."""
         return self.trained_before + time.time() - self.started
 
     def scalars(self, values: dict, step: int) -> None:
-        values = {k: float(v) for k, v in values.items()}
         for k, v in values.items():
-            self.writer.add_scalar(k, v, step)
+            self.writer.add_scalar(k, float(v), step)
 
     def eval(self, phase: str, step: int, success: float, ret: float, fresh_success: float = math.nan,
              fresh_return: float = math.nan) -> None:
@@ -1511,46 +1401,42 @@ class Logger:
         self.eval_rows.append({"phase": phase, "step": step, **played, "wall_time": round(time.time(), 3),
                                "train_time": round(self.train_time(), 3)})
         write_csv(self.run_dir / "evals.csv", self.eval_fields, self.eval_rows)
-        prefix = "offline" if phase == "offline" else "eval"
-        self.scalars({f"{prefix}/{k}": v for k, v in played.items()}, step)
-        fresh = f"  fresh starts: success {fresh_success:.2f}  return {fresh_return:.1f}" if "fresh_return" in played else ""
+        self.scalars({f"{'offline' if phase == 'offline' else 'eval'}/{k}": v for k, v in played.items()}, step)
         fixed = f" success {success:.2f}  return {ret:.1f}" if "return" in played else ""
+        fresh = f"  fresh starts: success {fresh_success:.2f}  return {fresh_return:.1f}" if "fresh_return" in played \
+            else ""
         print(f"[{phase} {step}] eval{fixed}{fresh}", flush=True)
 
     def tick(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int) -> None:
-        """Between --log-every lines (the same arguments): the progress line, on stdout only, once LINE_EVERY_S have
-        passed since the last line."""
+        """Between --log-every lines: the progress line, on stdout only, once LINE_EVERY_S have passed."""
         if time.time() - self.clock >= self.LINE_EVERY_S:
             self.progress(phase, step, total, updates, env_steps, updates_left, logged=False)
 
     def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int,
                  logged: bool = True) -> float | None:
-        """updates / env_steps: counts since the last --log-every line; updates_left: gradient steps still to run.
-        Prints the rates since the last line and returns the ETA (s; None until an update is timed): env steps left x
-        their measured cost + updates_left x theirs, each cost from an interval of that kind alone (warm-up: env
-        steps; offline: updates) or net of the other. logged: a --log-every line, whose rates over its whole interval
-        are also TensorBoard scalars (tick's lines in between are stdout only)."""
+        """The progress line: the rates since the last line and the ETA (s; None until an update is timed), env steps
+        left x their cost + updates_left x theirs, each cost timed over an interval of that kind alone (warm-up: env
+        steps; offline: updates) or net of the other. updates / env_steps: since the last --log-every line; logged:
+        this is one, whose rates over its interval are TensorBoard scalars too."""
         now = time.time()
-        elapsed = max(now - self.clock, 1e-9)  # since the last line of either kind
+        elapsed = max(now - self.clock, 1e-9)
         new_updates, new_env_steps = updates - self.line_counts[0], env_steps - self.line_counts[1]
         if new_env_steps and not new_updates:
-            self.env_step_cost = elapsed / new_env_steps
+            self.costs["env_step"] = elapsed / new_env_steps
         elif new_updates:
-            self.update_cost = max(elapsed - new_env_steps * (self.env_step_cost or 0.0), 0.0) / new_updates
+            self.costs["update"] = max(elapsed - new_env_steps * (self.costs["env_step"] or 0.0), 0.0) / new_updates
         if logged:
             since_log = max(now - self.log_clock, 1e-9)
             self.scalars({"charts/updates_per_s": updates / since_log, "charts/env_steps_per_s": env_steps / since_log},
                          step)
             self.log_clock = now
         self.clock, self.line_counts = now, (0, 0) if logged else (updates, env_steps)
-        updates_per_s, env_steps_per_s = new_updates / elapsed, new_env_steps / elapsed
-        env_steps_left = total - step if phase == "online" else 0
         eta = None
-        if not updates_left or self.update_cost is not None:
-            eta = env_steps_left * (self.env_step_cost or 0.0) + updates_left * (self.update_cost or 0.0)
-        eta_text = "? (no update timed yet)" if eta is None else f"{eta / 60:.1f} min"
-        print(f"[{phase} {step}/{total}] {updates_per_s:.1f} updates/s  "
-              f"{env_steps_per_s:.1f} env steps/s  ETA {eta_text}", flush=True)
+        if not updates_left or self.costs["update"] is not None:
+            env_steps_left = total - step if phase == "online" else 0
+            eta = env_steps_left * (self.costs["env_step"] or 0.0) + updates_left * (self.costs["update"] or 0.0)
+        print(f"[{phase} {step}/{total}] {new_updates / elapsed:.1f} updates/s  {new_env_steps / elapsed:.1f} env "
+              f"steps/s  ETA {'? (no update timed yet)' if eta is None else f'{eta / 60:.1f} min'}", flush=True)
         return eta
 
     def close(self) -> None:

@@ -295,6 +295,19 @@ class TaskEnv:
         self.env.close()
 
 
+def check_maze_cells(task_name: str, start_cell=None, goal_cell=None) -> None:
+    """--maze-start / --maze-goal: a maze task's free cells, not the same one (ValueError saying what is wrong)."""
+    if start_cell is None and goal_cell is None:
+        return
+    maze = get_task(task_name).maze
+    if not maze:
+        raise ValueError(f"task {task_name!r} has no maze (they apply to pointmaze and antmaze)")
+    with_start_and_goal(maze, start_cell, goal_cell)  # each cell a free one
+    start, goal = tuple(start_cell or maze_cells(maze, "r")[0]), tuple(goal_cell or maze_cells(maze, "g")[0])
+    if start == goal:
+        raise ValueError(f"start and goal on the same cell {start}: every episode would begin at its goal")
+
+
 def with_start_and_goal(maze: tuple[str, ...], start_cell=None, goal_cell=None) -> tuple[str, ...]:
     """The maze with its start ("r") and/or goal ("g") cell moved to the given (row, column)."""
     rows = [list(r) for r in maze]

@@ -529,7 +529,7 @@ def test_messages_name_the_close_task_and_take_one_line(tmp_path, monkeypatch, c
     assert "\n" not in str(err.value)
     monkeypatch.setattr(data, "load_dataset", lambda *a, **k: pytest.fail("the dataset was loaded before the refusal"))
     refused(lambda: cql.main(tiny_args(cql, tmp_path, env="pen-binary", maze_start=(1, 1))), "task 'pen-binary' has no maze")
-    refused(lambda: cql.main(dataclasses.replace(tiny_args(cql, tmp_path), device="mps")), "runs on cpu or cuda")
+    refused(lambda: cql.main(dataclasses.replace(tiny_args(cql, tmp_path), device="mps")), "not a torch device this project runs on")
 
 
 @pytest.mark.parametrize("algo", ["cql", "sac", "iql"])

@@ -65,6 +65,12 @@ def test_a_maze_cell_that_is_a_wall_is_refused_before_the_data_loads(algo, tmp_p
         module.main(tiny_args(module, tmp_path, maze_goal=(0, 0)))
     err = capsys.readouterr().err.strip()
     assert refused.value.code == 2 and err.startswith("error: --maze-start / --maze-goal: cell (0, 0) is a wall"), err
+    # a start on the goal's cell (or a goal on the start's): every episode would begin solved, success 1.00
+    for cells in (dict(maze_start=(1, 1)), dict(maze_start=(3, 3), maze_goal=(3, 3))):
+        with pytest.raises(SystemExit):
+            module.main(tiny_args(module, tmp_path, **cells))
+        assert "start and goal on the same cell (" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == ["tmp"]  # no run directory (tmp: this test's TMPDIR)
 
 
 @pytest.mark.parametrize("algo", ALGO_FILES)
@@ -173,12 +179,12 @@ def test_checkpoints_and_run_directories_are_checked_for_what_they_are(pointmaze
     assert not any((tmp_path / name).exists() for name in "abcde")
     # --resume of another file's run directory names the file that wrote it
     for module in (iql, anchor):
-        with pytest.raises(SystemExit, match=f"a run directory of cql.py, not of {module.ALGO}.py: continue it with "
-                                             f"python algos/cql.py --resume {source}"):
+        with pytest.raises(SystemExit, match=f"no config.json there that a run of {module.ALGO}.py wrote \\(a run of "
+                                             f"cql.py: continue it with python algos/cql.py --resume {source}\\)"):
             module.resolve_args(["--resume", str(source)])
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "config.json").write_text("{not json")
-    with pytest.raises(SystemExit, match="no config.json there that a run of algos/ wrote"):
+    with pytest.raises(SystemExit, match="no config.json there that a run of cql.py wrote$"):
         cql.resolve_args(["--resume", str(tmp_path / "broken")])
     # a truncated checkpoint.pt in a run directory
     (source / "checkpoint.pt").write_bytes((source / "checkpoint.pt").read_bytes()[:500])
