@@ -864,14 +864,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
 
 def config_flags(config: dict) -> list[str]:
     """A run's settings as the command line that gives them (None as tyro's "None")."""
-    argv = []
-    for name, value in config.items():
-        flag = f"--{name.replace('_', '-')}"
-        if isinstance(value, bool):
-            argv.append(flag if value else f"--no-{name.replace('_', '-')}")
-        else:
-            argv += [flag, *map(str, value if isinstance(value, list) else [value])]
-    return argv
+    return [part for k, v in config.items() for part in ([f"--{'' if v else 'no-'}{k.replace('_', '-')}"]
+            if isinstance(v, bool) else [f"--{k.replace('_', '-')}", *map(str, v if isinstance(v, list) else [v])])]
 
 
 def parse_flags(argv: list[str], default: Args, where: str = "") -> Args:
@@ -928,18 +922,16 @@ def busy_cores(seconds: float = 0.2) -> float:
 
 
 def keep_freed_memory() -> None:
-    """glibc's malloc keeps what an update frees for the next one, not handing large blocks back to the OS to fault
-    in again: 3-20 % of an eager CPU update (tests/README.md, "Page faults"). The numbers stay the same."""
+    """glibc's malloc keeps what an update frees for the next one, not handing it back to the OS to fault in again:
+    3-20 % of an eager CPU update (tests/README.md, "Page faults"). The numbers stay the same."""
     try:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to set
         return
-    # M_MMAP_THRESHOLD (-3): no own mmap under 1 GiB (older glibc caps it at 32 MiB); M_TRIM_THRESHOLD (-1): freed
-    # memory stays in the heap; M_TOP_PAD (-2): the heap grows 64 MiB at a time
-    if not mallopt(-3, 1 << 30):
+    if not mallopt(-3, 1 << 30):  # M_MMAP_THRESHOLD: no own mmap under 1 GiB (older glibc caps it at 32 MiB)
         mallopt(-3, 32 << 20)
-    mallopt(-1, 1 << 30)
-    mallopt(-2, 64 << 20)
+    mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: freed memory stays in the heap
+    mallopt(-2, 64 << 20)  # M_TOP_PAD: the heap grows 64 MiB at a time
 
 
 def compiled(update: typing.Callable, args: Args) -> typing.Callable:
@@ -955,8 +947,8 @@ def compiled(update: typing.Callable, args: Args) -> typing.Callable:
 
 
 def write_atomic(content: bytes | str | dict, path: Path) -> None:
-    """A temporary file renamed over path: a kill or a full disk leaves the last complete file. A dict is torch.save-d
-    through memory, so that a full disk is the OS's own "No space left on device"."""
+    """A temporary file renamed over path: a kill or a full disk leaves the last complete file (a dict is torch.save-d
+    through memory, so that a full disk is the OS's own "No space left on device")."""
     if isinstance(content, dict):
         buffer = io.BytesIO()
         torch.save(content, buffer)
@@ -1146,8 +1138,10 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
         if args.resume:
             lengthen(args, run_dir, state)
             print(f"[{ALGO}] {run_dir} holds no checkpoint yet: starting from the beginning", flush=True)
+        elif held := sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE):  # since check_run_dir looked
+            refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
         else:
-            start_fresh(args, run_dir)
+            write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
         if offline_checkpoint is not None:
             load_agent_state(agent, offline_checkpoint["agent"])
             state.update(phase="online")
@@ -1156,13 +1150,6 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
         print(f"[{ALGO}] {run_dir} already finished: nothing to resume", flush=True)
         return None
     return state
-
-
-def start_fresh(args: Args, run_dir: Path) -> None:
-    """A new run's config.json, in a directory still empty under its lock (a run never deletes anything)."""
-    if held := sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE):
-        refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
-    write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
 
 
 def lengthen(args: Args, run_dir: Path, state: dict) -> None:
@@ -1185,21 +1172,23 @@ def load_offline_data(args: Args) -> data.OfflineData:
 
 
 def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers)."""
+    """The training env and the evaluation env (--eval-envs workers, one episode each at least)."""
     maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
     workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
+    if workers > args.eval_episodes:
+        print(f"[{ALGO}] --eval-envs {workers}: {args.eval_episodes} workers, one per evaluation episode", flush=True)
+        workers = args.eval_episodes
     return data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(args.env, layout, workers, **maze)
 
 
 class Run:
-    """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished);
-    updated(...) after each update, log(...) at every step, evaluate(phase, step), safe_point(...) where it may stop,
-    save(name) for the agent's files, end_offline(), finish(). Two guards:
-    - a non-finite loss stops the run with no host sync per update: updated() ORs each loss's non-finiteness into
-      flags on the device, read every --log-every steps and before anything is saved;
-    - SIGTERM (Slurm's preemption), SIGUSR1 (sbatch --signal=USR1@120) and SIGINT (Ctrl-C) are noted; the next safe
-      point (offline: after an update; online: at an episode's end, as an env's state is not saved) writes
-      checkpoint.pt and exits with status 128 + the signal's number, and --resume goes on exactly from there."""
+    """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished), then
+    updated() after each update, log() each step, evaluate(), safe_point() where it may stop, save(name),
+    end_offline(), finish(). A non-finite loss stops it with no host sync per update: updated() ORs each loss's
+    non-finiteness into flags on the device, read every --log-every steps and before anything is saved. SIGTERM
+    (Slurm's preemption), SIGUSR1 (sbatch --signal=USR1@120) and SIGINT (Ctrl-C) stop it at the next safe point
+    (offline: after an update; online: at an episode's end, as an env's state is not saved) with checkpoint.pt
+    written and exit status 128 + the signal's number; --resume goes on exactly from there."""
 
     def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                  offline_checkpoint: dict | None, device: torch.device, env: data.TaskEnv,
@@ -1220,8 +1209,7 @@ class Run:
                                                                              signal.SIGINT)}
 
     def stop_requested(self, signum: int, frame) -> None:
-        """A signal to stop at the next safe point; a second Ctrl-C stops at once, with no checkpoint."""
-        if signum == signal.SIGINT and self.received == signal.SIGINT:
+        if signum == signal.SIGINT and self.received == signal.SIGINT:  # a second Ctrl-C: at once, no checkpoint
             raise KeyboardInterrupt
         self.received = signum
 
@@ -1230,20 +1218,20 @@ class Run:
                                                    self.device))
 
     def save(self, name: str) -> None:
-        """checkpoint.pt: all that --resume needs (the online buffer and the random streams too); another name
-        (offline.pt, offline_{t}.pt, final.pt): the agent and what --load-offline checks. After a finite check."""
-        state, agent, path = self.state, self.agent, self.run_dir / name
+        """checkpoint.pt: all that --resume needs (the online buffer and random streams too); another name (offline.pt,
+        offline_{t}.pt, final.pt): the agent and what --load-offline checks. Never what a non-finite loss trained."""
+        state, agent = self.state, self.agent
         state["train_time"] = self.logger.train_time()  # over every process of the run (Table C.2)
         self.check_finite(state["phase"], state["step"])
-        written_by = {"algo": ALGO, "architecture": self.expected, "torch_version": str(torch.__version__)}
+        saved = {"agent": agent_state(agent), "algo": ALGO, "architecture": self.expected,
+                 "torch_version": str(torch.__version__)}
         if name == "checkpoint.pt":
             device = self.online_buffer.columns["obs"].device
-            write_atomic({"agent": agent_state(agent), "online_buffer": self.online_buffer.state_dict(),
-                          "torch_rng": torch.get_rng_state(), "state": state, "run": run_identity(self.args),
-                          "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-                          **written_by}, path)
-        else:
-            write_atomic({"agent": agent_state(agent), **written_by, "args": dataclasses.asdict(self.args)}, path)
+            saved.update(online_buffer=self.online_buffer.state_dict(), torch_rng=torch.get_rng_state(), state=state,
+                         run=run_identity(self.args),
+                         cuda_rng=torch.cuda.get_rng_state(device) if device.type == "cuda" else None)
+        write_atomic(saved if name == "checkpoint.pt" else {**saved, "args": dataclasses.asdict(self.args)},
+                     self.run_dir / name)
 
     def updated(self, losses: dict[str, torch.Tensor], phase: str, step: int, count: int) -> None:
         """count gradient steps ran; the last one's losses, their non-finiteness flagged with no host sync."""
@@ -1264,7 +1252,7 @@ class Run:
         self.flags, self.since = None, (phase, step)
 
     def log(self, phase: str, step: int, updates_left: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
-        """Every --log-every steps (and at the offline phase's end): the finite check, the losses and diagnostics to
+        """Every --log-every steps (and at the offline phase's end): the finite check, losses and diagnostics to
         TensorBoard, the progress line; in between, a line every 30 s. updates_left: for the ETA."""
         total = self.args.offline_steps if phase == "offline" else self.args.online_steps
         env_steps = step - self.last_log if phase == "online" else 0
@@ -1278,8 +1266,8 @@ class Run:
             self.logger.tick(phase, step, total, self.updates, env_steps, updates_left)
 
     def safe_point(self, phase: str, step: int) -> None:
-        """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple),
-        and the stop if a signal came: checkpoint.pt, then the exit."""
+        """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple);
+        if a signal came, checkpoint.pt and the exit."""
         every, state = self.args.checkpoint_every, self.state
         if phase == "offline" and step % every == 0 and step < self.args.offline_steps:
             self.save("checkpoint.pt")
@@ -1293,15 +1281,13 @@ class Run:
             self.close()
             raise SystemExit(128 + self.received)
 
-    def end_offline(self) -> None:
-        """offline.pt, then the online phase's start in checkpoint.pt."""
+    def end_offline(self) -> None:  # offline.pt, then the online phase's start in checkpoint.pt
         self.save("offline.pt")
         self.state.update(phase="online", step=0, episode=0)
         self.save("checkpoint.pt")
         self.last_log, self.updates = 0, 0
 
-    def finish(self) -> None:
-        """final.pt, and checkpoint.pt marked finished (a --resume then has nothing to do)."""
+    def finish(self) -> None:  # final.pt, and checkpoint.pt marked finished: a --resume has nothing to do
         self.save("final.pt")
         self.state["finished"] = True
         self.save("checkpoint.pt")

@@ -329,7 +329,16 @@ def make_env(task_name: str, layout: str = "minari", *, train: bool = True, hori
 
     Maze tasks start and end in the task's fixed cells unless start_cell / goal_cell move them.
     """
+    keep_mujoco_log_out_of_cwd()
     return TaskEnv(get_task(task_name), layout, train, horizon, start_cell, goal_cell)
+
+
+def keep_mujoco_log_out_of_cwd() -> None:
+    """MuJoCo's warnings (NaN controls, an unstable simulation) to stderr, one line each: without a handler MuJoCo
+    appends them to MUJOCO_LOG.TXT in the current folder, the user's (or the repository, in tests)."""
+    import mujoco
+
+    mujoco.set_mju_user_warning(lambda message: print(f"[mujoco] warning: {message}", file=sys.stderr, flush=True))
 
 
 def episode_success(task_name: str, step_successes: list[float]) -> float:

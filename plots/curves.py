@@ -264,6 +264,8 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     else:
         runs = metrics.runs_from_arguments(a.runs, a.eval_starts)
     names = metrics.parse_names(a.name)
+    runs = metrics.one_run_per_seed(runs, names, a.factor)  # tables.py's rule: no seed counted twice
+    fresh = metrics.one_run_per_seed(fresh, names, a.factor) if fresh else fresh
     titles = plot(runs, a.out, offline=a.offline, names=names, groups=a.group, reference=a.reference, factor=a.factor,
                   fresh=fresh)
     print(f"wrote {a.out}: panels {', '.join(titles)}")

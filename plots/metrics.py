@@ -125,9 +125,20 @@ def read_run(run_dir: Path, starts: str = "fixed") -> Run:
         online = [(int(r["step"]), float(r[column]), float(r["train_time"]) if timed else float(r["wall_time"]))
                   for r in rows if r["phase"] == "online"]
         offline = [(int(r["step"]), float(r[column])) for r in rows if r["phase"] == "offline" and r.get(column)]
+        odd = sorted({r["phase"] for r in rows} - {"offline", "online"})
     except (KeyError, TypeError, ValueError) as e:
         raise RunError(f"evals.csv is malformed ({e!r}); expected columns phase,step,success_rate,return,wall_time"
                        "[,train_time]") from None
+    if odd:
+        raise RunError(f"evals.csv has rows of phase {', '.join(map(repr, odd))}: a run writes 'offline' and 'online' "
+                       "only (a hand-edited file?)")
+    if not all(0 <= s <= 1 for s in [s for _, s, _ in online] + [s for _, s in offline]):  # NaN fails too
+        raise RunError(f"evals.csv holds a {column} outside [0, 1] or NaN, which no run writes (a share of episodes): "
+                       "a damaged or hand-edited file")
+    for phase, steps in (("online", [s for s, _, _ in online]), ("offline", [s for s, _ in offline])):
+        if any(later <= earlier for earlier, later in zip(steps, steps[1:])):
+            raise RunError(f"evals.csv's {phase} steps do not increase (repeated or out of order): a damaged or "
+                           "hand-edited file")
     times = np.array([t for _, _, t in online])
     if len(times) and (not np.isfinite(times).all() or (np.diff(times) < 0).any()):
         line = 2 + next((k for k, r in enumerate(rows) if r["phase"] == "online"), 0)
@@ -455,6 +466,19 @@ def load_runs(run_dirs: list[Path], starts: str = "fixed") -> tuple[list[Run], l
         except RunError as e:
             skipped.append(f"skipping {d}: {e}")
     return runs, skipped
+
+
+def one_run_per_seed(runs: list[Run], names: dict[str, str] | None = None, factor: str | None = None) -> list[Run]:
+    """The rule of every table and curve: a directory named twice (overlapping globs) counts once, and two
+    directories of one cell's settings and seed are refused (they would count one run twice)."""
+    runs = list({r.dir.resolve(): r for r in runs}.values())
+    labels, first = column_labels(runs, names, factor)[0], {}
+    for r in runs:
+        twin = first.setdefault((r.task, labels[r.dir], r.config["seed"]), r.dir)
+        if twin != r.dir:
+            raise SystemExit(f"{twin} and {r.dir}: the same settings and seed ({r.task}, {labels[r.dir]}, seed "
+                             f"{r.config['seed']}), so a cell would count one run twice; pass one of them")
+    return runs
 
 
 def runs_from_arguments(run_dirs: list[Path], starts: str = "fixed") -> list[Run]:

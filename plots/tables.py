@@ -10,8 +10,8 @@ online steps to the runs', --windows thesis keeps its absolute steps and adds th
   C.2 online training hours per run
 Cells are mean ± standard error over seeds, the best of a row in bold (highest success, lowest failure
 or hours; ties all bold). Runs whose settings differ (other than seed and paths) are separate columns
-named by the differing settings. A cell over fewer seeds than the row's most is marked (n=k); a column
-with unfinished runs is marked † and the runs are listed under the table. With several tasks the last
+named by the differing settings. A cell over fewer seeds than its row's most or its column's on any task is
+marked (n=k); a column with unfinished runs is marked † and the runs are listed under the table. With several tasks the last
 rows aggregate over them: mean and IQM with stratified-bootstrap 95 % intervals (rliable's estimators), over
 only the tasks every column has (marked ‡ when that leaves some out). Two directories with the same settings
 and seed are refused (a cell would count one run twice).
@@ -73,19 +73,13 @@ def build(runs: list[metrics.Run], windows: str = "scaled", names: dict[str, str
           factor: str | None = None) -> dict:
     """Every cell: (table key, task, column) -> seed summary; plus the columns, tasks and unfinished runs.
     names renames columns (label -> name, metrics.column_labels); factor splits each column by that setting."""
-    runs = list({r.dir.resolve(): r for r in runs}.values())  # a directory named twice (overlapping globs) once
+    runs = metrics.one_run_per_seed(runs, names, factor)
     labels, columns, base = metrics.column_labels(runs, names, factor)
     tasks = sorted({r.task for r in runs})
     values = defaultdict(list)  # (metric, task, column) -> per-seed values
     by_seed = defaultdict(dict)  # (metric, task, column) -> {seed: value}, for paired differences
     seeds = defaultdict(set)
     unfinished = defaultdict(list)
-    first = {}  # (task, column, seed) -> the run directory that has it
-    for r in runs:
-        twin = first.setdefault((r.task, labels[r.dir], r.config["seed"]), r.dir)
-        if twin != r.dir:
-            raise SystemExit(f"{twin} and {r.dir}: the same settings and seed ({r.task}, {labels[r.dir]}, seed "
-                             f"{r.config['seed']}), so a cell would count one run twice; pass one of them")
     for r in runs:
         m = metrics.run_metrics(r, windows)
         col = labels[r.dir]
@@ -231,7 +225,10 @@ def markdown(table: dict) -> str:
         out += [f"**Table {key}: {title}** (mean ± SE over seeds)", "", header, "|---" * (len(cols) + 1) + "|"]
         for task in table["tasks"]:
             best = best_columns(table, key, task, lower)
+            # a cell over fewer seeds than its row's most, or than its column has on any task, is marked
             most = max(table["cells"][(key, task, c)]["n"] for c in cols if (key, task, c) in table["cells"])
+            column_most = {c: max(table["cells"][(key, t, c)]["n"] for t in table["tasks"] if (key, t, c) in table["cells"])
+                           for c in cols if any((key, t, c) in table["cells"] for t in table["tasks"])}
             row = []
             for c in cols:
                 cell = table["cells"].get((key, task, c))
@@ -242,7 +239,7 @@ def markdown(table: dict) -> str:
                 text = f"**{text}**" if c in best else text
                 if key == "F.5" and table.get("eval_starts") == "fresh":  # what sampling alone gives (noise floor)
                     text += f" (floor {fmt(metrics.seed_summary(table['values'][('floor_early', task, c)])['mean'], key)})"
-                row.append(text + (f" (n={cell['n']})" if cell["n"] < most else ""))
+                row.append(text + (f" (n={cell['n']})" if cell["n"] < max(most, column_most[c]) else ""))
             out.append(f"| {task} | " + " | ".join(row) + " |")
         for name, point, interval in (("mean", "mean", "mean_ci"), ("IQM", "iqm", "iqm_ci")) * (len(table["tasks"]) > 1):
             row = []

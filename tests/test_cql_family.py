@@ -40,7 +40,7 @@ OWN = {
     # no offline phase, no CQL term or multiplier, no offline data in the buffer
     "sac": {"ALGO", "Args", "PRESETS", "TASK_PRESETS", "preset", "Agent", "make_agent", "backup_actions",
             "critic_objective", "actor_objective", "update_step", "high_utd_update_step", "ReplayBuffer", "agent_state",
-            "load_agent_state", "restore_or_start", "main"},
+            "load_agent_state", "main"},
     # the IQL losses; its optional KL term (thesis §5.4) is anchor.py's on IQL's Gaussian actor
     "iql": {"ALGO", "Args", "PRESETS", "STARTS_FROM", "preset", "actor_loss", "update_step",
             "gaussian_kl", "kl_weight_schedule", "main"},

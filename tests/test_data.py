@@ -525,3 +525,14 @@ def test_a_killed_builds_staging_is_removed_and_a_running_ones_kept(minari_cache
     assert f"removed {stale}, left by a build that was killed" in capsys.readouterr().out
     assert sorted(p.name for p in minari_cache.glob(".staging-*")) == [".staging-running"]
     held.close()
+
+
+def test_mujoco_warnings_write_no_log_file_into_the_current_folder(tmp_path, monkeypatch, capfd):
+    """A NaN action makes MuJoCo warn; it goes to stderr, not to MUJOCO_LOG.TXT in the folder the run started in."""
+    monkeypatch.chdir(tmp_path)
+    env = data.make_env("pointmaze-umaze", train=False)
+    env.reset(seed=0)
+    env.step(np.full(env.action_dim, np.nan, dtype=np.float32))
+    env.close()
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert "[mujoco] warning: Nan, Inf or huge value" in capfd.readouterr().err

@@ -190,3 +190,15 @@ def test_checkpoints_and_run_directories_are_checked_for_what_they_are(pointmaze
     (source / "checkpoint.pt").write_bytes((source / "checkpoint.pt").read_bytes()[:500])
     with pytest.raises(SystemExit, match="--resume .*checkpoint.pt: not a checkpoint this torch can read"):
         cql.main(cql.resolve_args(["--resume", str(source)]))
+
+
+def test_more_eval_workers_than_episodes_are_capped(tmp_path, monkeypatch, capsys):
+    """--eval-envs 64 with 2 episodes on 2 cores would spawn 64 workers for nothing (and hang the machine): 2."""
+    import cql
+    import data
+
+    made = {}
+    monkeypatch.setattr(data, "make_eval_env", lambda task, layout, workers, **maze: made.setdefault("workers", workers))
+    args = dataclasses.replace(tiny_args(cql, tmp_path), eval_envs=64, eval_episodes=2)
+    cql.make_envs(args, "minari")
+    assert made["workers"] == 2 and "--eval-envs 64: 2 workers, one per evaluation episode" in capsys.readouterr().out
