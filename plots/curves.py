@@ -246,6 +246,8 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     p.add_argument("--factor", default=None, metavar="SETTING",
                    help="split each column by this setting (e.g. num_critics): columns become 'NAME num_critics=10'")
     a = p.parse_args(argv)
+    metrics.check_image_output(a.out, "-o")
+    metrics.check_image_output(a.profile, "--profile")
     if a.reference and not a.group:
         p.error("--reference needs --group (without groups every column is in the one row already)")
     fresh = None

@@ -212,6 +212,7 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     p.add_argument("-o", "--out", type=Path, required=True, help="image file to write")
     p.add_argument("--states", type=int, default=1000, help="online-buffer states per snapshot")
     a = p.parse_args(argv)
+    metrics.check_image_output(a.out, "-o")
     runs, skipped = metrics.load_runs(a.runs)
     labels = metrics.label_runs(runs)
     groups = defaultdict(list)

@@ -440,6 +440,21 @@ def performance_profile(scores: dict[str, np.ndarray], taus: np.ndarray, reps: i
         return rly.create_performance_profile(scores, taus, reps=reps)
 
 
+def check_image_output(path: Path | None, flag: str) -> None:
+    """An image file name whose extension names a format matplotlib writes, or a one-line refusal (exit status 2)
+    before any work: a folder, or a name without such an extension, would fail only once the figure is drawn."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    if path is None:
+        return
+    why = ("a folder: give a file name in it, such as curves.png" if Path(path).is_dir() else None
+           if Path(path).suffix[1:].lower() in FigureCanvasBase.get_supported_filetypes() else
+           "no image extension matplotlib knows (.png, .pdf, .svg, ...)")
+    if why:
+        print(f"error: {flag} {path}: {why}", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def write_output(path: Path, write) -> None:
     """write(tmp) makes the file at a temporary name beside path (the same extension, for matplotlib), renamed over
     path once complete: an interrupted tool leaves the last whole file, and a path that cannot be written (or an

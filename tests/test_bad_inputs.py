@@ -452,7 +452,7 @@ def test_a_plot_refuses_an_output_it_cannot_write(tmp_path, capsys):
             call()
         assert err.value.code == 2
         lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
-        assert len(lines) == 1 and "cannot" in lines[0], lines
+        assert len(lines) == 1 and ("cannot" in lines[0] or "no image extension matplotlib knows" in lines[0]), lines
     assert not list(tmp_path.glob(".*partial*"))
 
 

@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 import sys
 
 import numpy as np
@@ -356,3 +357,52 @@ def test_scalars_export_every_logged_point(tmp_path):
     assert rows[2] == "2,0.002," and rows[3] == "4,0.004,0.998667"
     with pytest.raises(SystemExit, match="no scalar anchor/klx"):
         scalars.main([str(tmp_path), "--tags", "anchor/klx"])
+
+
+def test_curves_count_a_seed_once_as_tables_do(tmp_path):
+    """A folder named twice is drawn once; a copy with the same settings and seed is refused, the same rule as the
+    tables' (metrics.one_run_per_seed)."""
+    runs = comparison(tmp_path)
+    panels = curves.main([str(r) for r in runs + [runs[0]]] + ["-o", str(tmp_path / "c.png")])
+    assert "cql (4 seeds)" in panels["pen-binary"]
+    copy = write_run(tmp_path / "copy-of-cql0", "cql", "pen-binary", 0, critic_lr=3e-4)
+    with pytest.raises(SystemExit, match="the same settings and seed .*a cell would count one run twice"):
+        curves.main([str(r) for r in runs + [copy]] + ["-o", str(tmp_path / "d.png")])
+    assert not (tmp_path / "d.png").exists()
+
+
+@pytest.mark.parametrize("rows,says", [
+    (["online,0,7.5,0,0", "online,100,0.5,0,1"], "outside [0, 1] or NaN"),
+    (["online,0,-3,0,0", "online,100,0.5,0,1"], "outside [0, 1] or NaN"),
+    (["online,0,inf,0,0", "online,100,0.5,0,1"], "outside [0, 1] or NaN"),
+    (["online,0,nan,0,0", "online,100,0.5,0,1"], "outside [0, 1] or NaN"),
+    (["online,0,0.5,0,0", "online,200,0.5,0,1", "online,100,0.5,0,2"], "online steps do not increase"),
+    (["online,0,0.5,0,0", "online,0,0.5,0,1"], "online steps do not increase"),
+    (["offline,500,0.5,0,0", "offline,500,0.5,0,0", "online,0,0.5,0,1"], "offline steps do not increase"),
+    (["Online,0,0.5,0,0", "online,0,0.5,0,1"], "rows of phase 'Online'")])
+def test_an_evals_csv_no_run_writes_is_skipped_with_the_reason(tmp_path, rows, says):
+    d = write_run(tmp_path / "r")
+    (d / "evals.csv").write_text("phase,step,success_rate,return,wall_time\n" + "\n".join(rows) + "\n")
+    with pytest.raises(metrics.RunError, match=re.escape(says)):
+        metrics.read_run(d)
+
+
+def test_a_cell_with_fewer_seeds_than_its_column_elsewhere_is_marked(tmp_path):
+    """cql has 3 seeds on pen and 1 on door, the only column: door's cell says (n=1) though its row has no more."""
+    runs = [write_run(tmp_path / "pen" / f"s{s}", seed=s) for s in range(3)]
+    runs.append(write_run(tmp_path / "door" / "s0", env="door-binary"))
+    text = tables.markdown(tables.build([metrics.read_run(r) for r in runs]))
+    f1 = text.split("**Table F.1")[1].split("**Table")[0]
+    assert "| door-binary | 0.70 ± 0.00 (n=1) |" in f1 and "| pen-binary | 0.70 ± 0.00 |" in f1
+
+
+def test_an_image_output_without_a_known_extension_is_refused_before_any_work(tmp_path, capsys):
+    run = write_run(tmp_path / "r")
+    for out in (tmp_path, tmp_path / "curves", tmp_path / "curves.partial"):
+        with pytest.raises(SystemExit) as refused:
+            curves.main([str(run), "-o", str(out)])
+        err = capsys.readouterr().err.strip()
+        assert refused.value.code == 2 and len(err.splitlines()) == 1 and err.startswith(f"error: -o {out}: "), err
+    with pytest.raises(SystemExit):
+        curves.main([str(run), "-o", str(tmp_path / "c.png"), "--profile", str(tmp_path / "p")])
+    assert "error: --profile" in capsys.readouterr().err and not (tmp_path / "c.png").exists()
