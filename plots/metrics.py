@@ -119,13 +119,17 @@ def read_run(run_dir: Path, starts: str = "fixed") -> Run:
     try:
         timed = all(r.get("train_time") not in (None, "") for r in rows if r["phase"] == "online")
         column = EVAL_STARTS[starts]
-        if any(r.get(column) in (None, "") for r in rows if r["phase"] == "online"):
+        played = config.get("eval_starts", "fixed")
+        if played not in (starts, "both") and any(r.get(column) in (None, "") for r in rows if r["phase"] == "online"):
+            other = "fresh" if starts == "fixed" else "fixed"
             raise RunError(f"no evaluation on {starts} start states (evals.csv has no {column}: the run's --eval-starts "
-                           f"was {config.get('eval_starts', 'fixed')})")
+                           f"was {played}); read its {other} ones with --eval-starts {other}")
         online = [(int(r["step"]), float(r[column]), float(r["train_time"]) if timed else float(r["wall_time"]))
                   for r in rows if r["phase"] == "online"]
         offline = [(int(r["step"]), float(r[column])) for r in rows if r["phase"] == "offline" and r.get(column)]
         odd = sorted({r["phase"] for r in rows} - {"offline", "online"})
+    except RunError:
+        raise
     except (KeyError, TypeError, ValueError) as e:
         raise RunError(f"evals.csv is malformed ({e!r}); expected columns phase,step,success_rate,return,wall_time"
                        "[,train_time]") from None

@@ -406,3 +406,15 @@ def test_an_image_output_without_a_known_extension_is_refused_before_any_work(tm
     with pytest.raises(SystemExit):
         curves.main([str(run), "-o", str(tmp_path / "c.png"), "--profile", str(tmp_path / "p")])
     assert "error: --profile" in capsys.readouterr().err and not (tmp_path / "c.png").exists()
+
+
+def test_a_run_of_the_other_starts_says_what_is_missing_not_malformed(tmp_path, capsys):
+    d = write_run(tmp_path / "fresh-only", eval_starts="fresh")
+    (d / "evals.csv").write_text("phase,step,success_rate,return,fresh_success_rate,fresh_return,wall_time\n"
+                                 "online,0,,,0.5,1,1\nonline,100,,,0.6,1,2\n")
+    with pytest.raises(SystemExit):
+        curves.main([str(d), "-o", str(tmp_path / "c.png")])
+    err = capsys.readouterr().err
+    assert "malformed" not in err and "no evaluation on fixed start states" in err
+    assert "the run's --eval-starts was fresh); read its fresh ones with --eval-starts fresh" in err
+    assert metrics.read_run(d, "fresh").success.tolist() == [0.5, 0.6]
