@@ -867,7 +867,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
                                        f"--resume {args.resume}: its config.json"))
     resumed = absolute_paths(parse_flags(argv, saved))  # the flags passed now, over the run's
     changed = [f"--{k.replace('_', '-')} {getattr(resumed, k)} (the run's: {getattr(saved, k)})"
-               for k in sorted(set(config) - RESUME_FLAGS) if getattr(resumed, k) != getattr(saved, k)]
+               for k in sorted({f.name for f in dataclasses.fields(Args)} - RESUME_FLAGS)
+               if getattr(resumed, k) != getattr(saved, k)]  # a flag newer than the run's config.json too
     if changed:
         refuse(f"--resume {args.resume} continues a run with the settings of its config.json, so {', '.join(changed)} "
                "cannot apply; start a new run with a fresh --run-dir (--help: what --resume takes)")

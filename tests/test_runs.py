@@ -213,3 +213,17 @@ def test_a_full_disk_leaves_the_last_complete_file(pointmaze_data, tmp_path, mon
     monkeypatch.undo()
     assert not list(run.glob("*.tmp"))
     assert cql.read_checkpoint(run / "checkpoint.pt", "--resume")["state"]["phase"] == "offline"
+
+
+def test_resume_refuses_a_flag_newer_than_the_runs_config(tmp_path):
+    """A run of a version before --eval-starts has no such key: it ran at the default, and --resume may not change it."""
+    import cql
+
+    run = tmp_path / "run"
+    run.mkdir()
+    config = {"algo": "cql", **dataclasses.asdict(cql.preset("pointmaze-umaze")), "run_dir": str(run)}
+    del config["eval_starts"]
+    (run / "config.json").write_text(json.dumps(config))
+    assert cql.resolve_args(["--resume", str(run)]).eval_starts == "fixed"
+    with pytest.raises(SystemExit, match=r"--eval-starts both \(the run's: fixed\) cannot apply"):
+        cql.resolve_args(["--resume", str(run), "--eval-starts", "both"])
