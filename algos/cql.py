@@ -692,7 +692,7 @@ def main(args: Args) -> Path:
             losses = update(agent, offline_buffer.sample(args.batch_size), args.alpha_off, args)
             run.updated(losses, "offline", state["step"], 1)
             state["step"] = step = state["step"] + 1
-            run.log("offline", step, args.offline_steps - step)  # every --log-every steps, a line every 30 s
+            run.log("offline", step)  # every --log-every steps, a line every 30 s
             if args.offline_eval_every and step % args.offline_eval_every == 0 and step < args.offline_steps:
                 run.evaluate("offline", step)
             if args.save_offline_every and step % args.save_offline_every == 0 and step < args.offline_steps:
@@ -728,7 +728,7 @@ def main(args: Args) -> Path:
             losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift)
             run.updated(losses, "online", step, args.utd)
         # TensorBoard and the progress line every --log-every steps, a line every 30 s between
-        run.log("online", step, args.utd * (args.online_steps - max(step, args.warmup_steps)), diagnostics)
+        run.log("online", step, diagnostics)
         if terminated or truncated:
             state["episode"] += 1
             run.safe_point("online", step)  # checkpoint.pt past each --checkpoint-every; a SIGTERM stops here
@@ -740,8 +740,8 @@ def main(args: Args) -> Path:
 
 # ---- run bookkeeping ----
 # Not the method, and byte for byte the same in every file that has it (algos/README.md lists each file's own): the
-# checks of the flags, the data and envs, the run directory, resume, checkpoints, signals and logging that main reaches
-# through a few calls and Run (Python looks names up when main runs). Their imports:
+# checks of the flags, the run directory, resume, checkpoints, signals and logging that main reaches through a few
+# calls and Run (Python looks names up when main runs). Their imports:
 import csv, ctypes, fcntl, io, json, re, signal, time, typing, zipfile  # noqa: E401, E402
 from typing import NoReturn  # noqa: E402
 
@@ -760,8 +760,7 @@ RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every
                 "wandb_project"}  # what --resume may change (the rest is the run: in config.json and checkpoint.pt)
 ALGO_FILES = ("cql", "anchor", "calql", "wsrl", "porl", "iql", "sac")
 RETIRED_FLAGS = ("overwrite",)  # in the config.json of runs of earlier versions, ignored on --resume
-LOCK_FILE = "run.lock"  # flock-ed by the process writing the run directory, for as long as it lives
-HELD_LOCKS: dict[Path, object] = {}  # run directory -> its open lock file, held by this process
+HELD_LOCKS: dict[Path, object] = {}  # run directory -> its run.lock, flock-ed by this process while it lives
 
 
 class NonFiniteLoss(RuntimeError):
@@ -785,8 +784,9 @@ def flag_domains() -> dict[str, str]:
     return {name: d for name, hint in typing.get_type_hints(Args, include_extras=True).items() if (d := domain(hint))}
 
 
-def check_domains(args: Args) -> None:
-    """Every numeric flag in its domain (each value of a tuple, which is not empty), the maze cells free ones."""
+def check_flags(args: Args) -> None:
+    """Every numeric flag in its domain (each value of a tuple, which is not empty), the maze cells free ones, and the
+    flags that must agree with each other."""
     for name, domain in flag_domains().items():
         value, flag, (test, allowed) = getattr(args, name), f"--{name.replace('_', '-')}", DOMAIN_TESTS[domain]
         if value == ():
@@ -797,11 +797,6 @@ def check_domains(args: Args) -> None:
         data.check_maze_cells(args.env, args.maze_start, args.maze_goal)
     except ValueError as e:
         refuse(f"--maze-start / --maze-goal: {e}")
-
-
-def check_flags(args: Args) -> None:
-    """The flags' domains, then the flags that must agree with each other."""
-    check_domains(args)
     if args.online_steps and args.warmup_steps > args.online_steps:
         refuse(f"--warmup-steps {args.warmup_steps} exceeds --online-steps {args.online_steps}: no online update would "
                "run (equal: a run that only collects and evaluates)")
@@ -818,7 +813,7 @@ def resolve_args(argv: list[str] | None = None) -> Args:
             if a.startswith("--env=") or (a == "--env" and k + 1 < len(argv))]
     if (envs or [Args.env])[-1] not in data.TASKS:  # the last one, as tyro takes it
         refuse(data.unknown_task(envs[-1]))
-    args = absolute_paths(parse_flags(argv, preset((envs or [Args.env])[-1])))
+    args = parse_flags(argv, preset((envs or [Args.env])[-1]))
     if not args.resume:
         return args
     try:
@@ -829,10 +824,11 @@ def resolve_args(argv: list[str] | None = None) -> Args:
         other = config.get("algo") if isinstance(config, dict) and config.get("algo") in ALGO_FILES else None
         refuse(f"--resume {args.resume}: no config.json there that a run of {ALGO}.py wrote" + (
             f" (a run of {other}.py: continue it with python algos/{other}.py --resume {args.resume})" if other else ""))
-    config = {k: v for k, v in config.items() if k not in ("algo", *RETIRED_FLAGS)}
-    saved = absolute_paths(parse_flags(config_flags(config), preset(config["env"]),
-                                       f"--resume {args.resume}: its config.json"))
-    resumed = absolute_paths(parse_flags(argv, saved))  # the flags passed now, over the run's
+    flags = [part for k, v in config.items() if k not in ("algo", *RETIRED_FLAGS) for part in (  # None: tyro's "None"
+        [f"--{'' if v else 'no-'}{k.replace('_', '-')}"] if isinstance(v, bool) else
+        [f"--{k.replace('_', '-')}", *map(str, v if isinstance(v, list) else [v])])]
+    saved = parse_flags(flags, preset(config["env"]), f"--resume {args.resume}: its config.json")
+    resumed = parse_flags(argv, saved)  # the flags passed now, over the run's
     changed = [f"--{k.replace('_', '-')} {getattr(resumed, k)} (the run's: {getattr(saved, k)})"
                for k in sorted({f.name for f in dataclasses.fields(Args)} - RESUME_FLAGS)
                if getattr(resumed, k) != getattr(saved, k)]  # a flag newer than the run's config.json too
@@ -842,24 +838,15 @@ def resolve_args(argv: list[str] | None = None) -> Args:
     return resumed
 
 
-def config_flags(config: dict) -> list[str]:
-    """A run's settings as the command line that gives them (None as tyro's "None")."""
-    return [part for k, v in config.items() for part in ([f"--{'' if v else 'no-'}{k.replace('_', '-')}"]
-            if isinstance(v, bool) else [f"--{k.replace('_', '-')}", *map(str, v if isinstance(v, list) else [v])])]
-
-
 def parse_flags(argv: list[str], default: Args, where: str = "") -> Args:
-    """tyro's parse, a bad flag getting tyro's own message; where: what was parsed, when not the command line."""
+    """tyro's parse, a bad flag getting tyro's own message (where: what was parsed, when not the command line), with
+    --dataset files and --load-offline made absolute (not a Minari id): a --resume from elsewhere finds them."""
     try:
-        return tyro.cli(Args, default=default, args=argv, description=__doc__)
+        args = tyro.cli(Args, default=default, args=argv, description=__doc__)
     except SystemExit as parse_error:
         if where and parse_error.code not in (0, None):
             print(f"error: {where} (tyro's message above)", file=sys.stderr)
         raise
-
-
-def absolute_paths(args: Args) -> Args:
-    """--dataset files and --load-offline made absolute (not a Minari id): a --resume from elsewhere finds them."""
     paths, dataset = {}, getattr(args, "dataset", None)
     if dataset and (dataset.endswith((".hdf5", ".h5", ".npy")) or ".npy," in dataset):
         paths["dataset"] = ",".join(os.path.abspath(part) for part in dataset.split(","))
@@ -873,19 +860,17 @@ def torch_device(args: Args) -> torch.device:
     keep_freed_memory()
     # torch may count more threads than the cores this process can use
     torch.set_num_threads(args.threads or max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
-    threads, cores = torch.get_num_threads(), os.cpu_count() or 1
-    spinning = threads > 1 and os.environ.get("OMP_WAIT_POLICY", "").upper() == "ACTIVE"
-    if spinning and (busy := busy_cores()) > cores - threads + 0.5:  # fewer idle cores than this run's threads
+    threads, cores, wait_policy = torch.get_num_threads(), os.cpu_count() or 1, os.environ.get("OMP_WAIT_POLICY", "")
+    if threads > 1 and wait_policy.upper() == "ACTIVE" and (busy := busy_cores()) > cores - threads + 0.5:  # spinning
         print(f"[{ALGO}] warning: other processes keep {busy:.1f} of the {cores} cores busy, and this run's {threads} "
               "threads spin when idle (OMP_WAIT_POLICY=ACTIVE): runs sharing cores slow each other down 20x or more; "
               "give each --threads C/R, or set OMP_WAIT_POLICY=PASSIVE", flush=True)
     name = args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu"
     if not re.fullmatch(r"cpu|cuda(:\d+)?", name):
         refuse(f"--device {args.device}: not a torch device this project runs on (auto, cpu, cuda, cuda:N)")
-    if name != "cpu" and not torch.cuda.is_available():
-        refuse(f"--device {args.device}: this machine has no CUDA device torch can use; pass --device cpu (or auto)")
-    if name != "cpu" and (torch.device(name).index or 0) >= torch.cuda.device_count():
-        refuse(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s), numbered from 0")
+    if name != "cpu" and (torch.device(name).index or 0) >= (count := torch.cuda.device_count()):  # 0 without CUDA
+        refuse(f"--device {args.device}: this machine has {count or 'no'} CUDA device(s) torch can use "
+               f"({'numbered from 0' if count else 'pass --device cpu or auto'})")
     return torch.device(name)
 
 
@@ -930,8 +915,7 @@ def write_atomic(content: bytes | str | dict, path: Path) -> None:
     """A temporary file renamed over path: a kill or a full disk leaves the last complete file (a dict is torch.save-d
     through memory, so that a full disk is the OS's own "No space left on device")."""
     if isinstance(content, dict):
-        buffer = io.BytesIO()
-        torch.save(content, buffer)
+        torch.save(content, buffer := io.BytesIO())
         content = buffer.getvalue()
     tmp = path.with_suffix(".tmp")
     try:
@@ -957,9 +941,9 @@ def check_run_dir(args: Args) -> Path:
                    f"{os.getpid()}")  # two started in one second differ
     if any(len(part.encode()) > 255 for part in run_dir.parts):
         refuse(f"--run-dir {str(run_dir)[:60]}...: holds a name of over 255 bytes, which no file system takes")
-    if (run_dir / LOCK_FILE).exists():
+    if (run_dir / "run.lock").exists():
         lock_run_dir(run_dir)  # another process writing there is refused now, not after the data load
-    held = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if run_dir.is_dir() else []
+    held = sorted(p.name for p in run_dir.iterdir() if p.name != "run.lock") if run_dir.is_dir() else []
     if held and not args.resume:
         refuse(f"--run-dir {run_dir} holds files already ({', '.join(held[:3])}{' ...' if len(held) > 3 else ''}): "
                f"continue its run with --resume {run_dir}, or pass a fresh --run-dir (a run never deletes anything: "
@@ -975,11 +959,8 @@ def lock_run_dir(run_dir: Path) -> None:
     the run (the same command twice, a sweep relaunched beside an orphan) is refused."""
     if run_dir.resolve() in HELD_LOCKS:
         return
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:  # read-only, under a file, ...: the OS says which
-        refuse(f"the run directory {run_dir} cannot be made: {e.strerror or e}")
-    lock = open(run_dir / LOCK_FILE, "a+")
+    run_dir.mkdir(parents=True, exist_ok=True)  # read-only, under a file, ...: the OS's error says which
+    lock = open(run_dir / "run.lock", "a+")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -987,8 +968,7 @@ def lock_run_dir(run_dir: Path) -> None:
         refuse(f"{run_dir} is being written by another process (pid {lock.read().strip() or '?'}): wait for it or "
                f"stop it, then --resume {run_dir}")
     lock.truncate(0)
-    lock.write(f"{os.getpid()}\n")
-    lock.flush()
+    print(os.getpid(), file=lock, flush=True)
     HELD_LOCKS[run_dir.resolve()] = lock
 
 
@@ -1014,7 +994,7 @@ def agent_state(agent: Agent) -> dict:
 
 
 def load_agent_state(agent: Agent, state: dict) -> None:
-    try:  # sizes were compared; this catches a checkpoint of an older version, which records none
+    try:  # --resume: a checkpoint of other sizes (one of an older version records no run) is refused here
         for k, m in agent.modules().items():
             m.load_state_dict(state[k])
         with torch.no_grad():
@@ -1025,36 +1005,29 @@ def load_agent_state(agent: Agent, state: dict) -> None:
 
 
 def read_checkpoint(path: Path | str, flag: str) -> dict:
-    """A checkpoint read to the CPU, or a one-line refusal naming the file: missing; damaged (a member failing its
-    CRC); not a torch archive; holding more than tensors and plain values (weights_only: unpickling an object could
-    run code, and checkpoints are passed around); NaN or inf weights (a diverged run)."""
-    if not Path(path).is_file():
-        refuse(f"{flag} {path}: {'a folder, not a checkpoint file' if Path(path).is_dir() else 'no such file'}")
+    """A checkpoint read to the CPU, or a one-line refusal naming the file: damaged (a member failing its CRC); not a
+    torch archive (torch's or the OS's message); holding more than tensors and plain values (weights_only: unpickling
+    an object could run code, and checkpoints are passed around); NaN or inf weights (a diverged run)."""
     try:
         with zipfile.ZipFile(path) as archive:
             damaged = archive.testzip()  # the first member whose CRC does not match
         if damaged is not None:  # refuse() exits: not caught below
             refuse(f"{flag} {path}: its member {damaged} fails its CRC check: damaged (a bad copy, a flipped bit)")
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch's own message, first line: a partial copy, another kind of file, ...
+    except Exception as e:  # the first line of the message: no such file, a partial copy, another kind of file, ...
         unsafe = re.search(r"GLOBAL [\w.]+", str(e))  # what weights_only would not unpickle
         refuse(f"{flag} {path}: " + (f"holds a pickled object, not only tensors and plain values ({unsafe[0]}): not "
                "loaded, as unpickling it could run code" if unsafe else
                f"not a checkpoint this torch can read ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"))
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("agent"), dict):
         refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
-    if bad := non_finite_tensors(checkpoint["agent"]):
+    bad = [f"{name}.{k}" for name, weights in checkpoint["agent"].items() for k, v in  # optimisers' moments not read
+           (weights.items() if isinstance(weights, dict) else [("", weights)]) if torch.is_tensor(v)
+           and v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
         refuse(f"{flag} {path}: {len(bad)} of the agent's tensors hold NaN or inf ({', '.join(bad[:3])}"
                f"{' ...' if len(bad) > 3 else ''}): a diverged or damaged checkpoint; give an earlier one")
     return checkpoint
-
-
-def non_finite_tensors(tree, name: str = "") -> list[str]:
-    """The dotted names of the floating-point tensors of a nested state dict that hold a NaN or an inf."""
-    if isinstance(tree, (dict, list, tuple)):
-        items = tree.items() if isinstance(tree, dict) else enumerate(tree)
-        return [bad for k, v in items for bad in non_finite_tensors(v, f"{name}.{k}" if name else str(k))]
-    return [name] if torch.is_tensor(tree) and tree.is_floating_point() and not torch.isfinite(tree).all() else []
 
 
 def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> dict | None:
@@ -1069,21 +1042,17 @@ def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> d
     return checkpoint
 
 
-def check_architecture(checkpoint: dict, path: Path | str, expected: dict, flag: str = "--load-offline") -> None:
-    """A checkpoint of the run's architecture (and of this file, for --resume), or a refusal (one of a version that
-    recorded neither is checked as it loads)."""
-    made_by, saved = checkpoint.get("algo"), checkpoint.get("architecture")
-    if flag == "--resume" and made_by not in (None, ALGO):
-        refuse(f"--resume: {path} is a checkpoint of {made_by}.py, not of {ALGO}.py (copied from another run?)")
-    mismatches = [f"{k}: checkpoint {saved.get(k)!r}, this run {v!r}" for k, v in expected.items()
-                  if saved is not None and saved.get(k) != v]
-    if mismatches:
-        refuse(f"{flag} {path} does not fit this run: {'; '.join(mismatches)} " + ("(pass the matching flags)" if flag
-               == "--load-offline" else "(was config.json edited, or the checkpoint copied from another run?)"))
+def check_architecture(checkpoint: dict, path: Path | str, expected: dict) -> None:
+    """--load-offline: a checkpoint of the run's architecture, or a refusal."""
+    if mismatches := [f"{k}: checkpoint {checkpoint['architecture'].get(k)!r}, this run {v!r}"
+                      for k, v in expected.items() if checkpoint["architecture"].get(k) != v]:
+        refuse(f"--load-offline {path} does not fit this run: {'; '.join(mismatches)} (pass the matching flags)")
 
 
 def check_same_run(checkpoint: dict, path: Path, args: Args) -> None:
-    """--resume: checkpoint.pt is the run's own (an older one records no run; a setting one side lacks is skipped)."""
+    """--resume: checkpoint.pt is this file's and the run's own (a setting one side lacks is skipped)."""
+    if checkpoint.get("algo") not in (None, ALGO):
+        refuse(f"--resume: {path} is a checkpoint of {checkpoint['algo']}.py, not of {ALGO}.py (copied from elsewhere?)")
     saved, mine = checkpoint.get("run") or {}, run_identity(args)
     if differ := [k for k in sorted(set(saved) & set(mine)) if saved[k] != mine[k]]:
         refuse(f"--resume: {path} is another run's checkpoint than its folder's config.json says ("
@@ -1101,31 +1070,29 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     lock_run_dir(run_dir)
     state = {"phase": "offline" if hasattr(args, "offline_steps") else "online", "step": 0, "episode": 0,
              "eval_rows": []}  # sac.py has no offline phase
-    checkpoint_path = run_dir / "checkpoint.pt"
-    if args.resume and checkpoint_path.exists():
-        checkpoint = read_checkpoint(checkpoint_path, "--resume")
-        check_architecture(checkpoint, checkpoint_path, expected, "--resume")
-        check_same_run(checkpoint, checkpoint_path, args)
+    path = run_dir / "checkpoint.pt"
+    checkpoint = read_checkpoint(path, "--resume") if args.resume and path.exists() else None
+    if checkpoint is not None:
+        check_same_run(checkpoint, path, args)
         state = checkpoint["state"]
-        lengthen(args, run_dir, state)
         load_agent_state(agent, checkpoint["agent"])
         online_buffer.load_state_dict(checkpoint["online_buffer"])
         torch.set_rng_state(checkpoint["torch_rng"])
         if device.type == "cuda":
             torch.cuda.set_rng_state(checkpoint["cuda_rng"], device)
-        print(f"[{ALGO}] resumed from {checkpoint_path}: {state['phase']} step {state['step']}", flush=True)
+        print(f"[{ALGO}] resumed from {path}: {state['phase']} step {state['step']}", flush=True)
+    elif args.resume:
+        print(f"[{ALGO}] {run_dir} holds no checkpoint yet: starting from the beginning", flush=True)
+    elif held := sorted(p.name for p in run_dir.iterdir() if p.name != "run.lock"):  # since check_run_dir looked
+        refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
     else:
-        if args.resume:
-            lengthen(args, run_dir, state)
-            print(f"[{ALGO}] {run_dir} holds no checkpoint yet: starting from the beginning", flush=True)
-        elif held := sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE):  # since check_run_dir looked
-            refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
-        else:
-            write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
-        if offline_checkpoint is not None:
-            load_agent_state(agent, offline_checkpoint["agent"])
-            state.update(phase="online")
-            print(f"[{ALGO}] loaded offline agent from {args.load_offline}: skipping the offline phase", flush=True)
+        write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
+    if args.resume:
+        lengthen(args, run_dir, state)
+    if checkpoint is None and offline_checkpoint is not None:
+        load_agent_state(agent, offline_checkpoint["agent"])
+        state.update(phase="online")
+        print(f"[{ALGO}] loaded offline agent from {args.load_offline}: skipping the offline phase", flush=True)
     if state.get("finished"):
         print(f"[{ALGO}] {run_dir} already finished: nothing to resume", flush=True)
         return None
@@ -1164,24 +1131,40 @@ def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | dat
 class Run:
     """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished), then
     updated() after each update, log() each step, evaluate(), safe_point() where it may stop, save(name),
-    end_offline(), finish(). A non-finite loss stops it with no host sync per update: updated() ORs each loss's
-    non-finiteness into flags on the device, read every --log-every steps and before anything is saved. SIGTERM
-    (Slurm's preemption), SIGUSR1 (sbatch --signal=USR1@120) and SIGINT (Ctrl-C) stop it at the next safe point
-    (offline: after an update; online: at an episode's end, as an env's state is not saved) with checkpoint.pt
-    written and exit status 128 + the signal's number; --resume goes on exactly from there."""
+    end_offline(), finish(); it writes TensorBoard (W&B with --track), evals.csv and the progress line. A non-finite
+    loss stops it (updated() ORs each loss's non-finiteness into flags on the device, read at each --log-every line
+    and save: no host sync per update). SIGTERM (Slurm's preemption), SIGUSR1 (sbatch --signal=USR1@120) and SIGINT
+    stop it at the next safe point (offline: after an update; online: at an episode's end, as an env's state is not
+    saved) with checkpoint.pt written and exit status 128 + the signal's number; --resume goes on from there."""
+
+    LINE_EVERY_S = 30.0  # a progress line at least this often, so that a slow run is told from a hung one
 
     def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                  offline_checkpoint: dict | None, device: torch.device, env: data.TaskEnv,
                  eval_env: data.TaskEnv | data.VectorEvalEnv):
+        from torch.utils.tensorboard import SummaryWriter
+
         self.args, self.run_dir, self.agent, self.online_buffer = args, run_dir, agent, online_buffer
-        self.eval_env, self.device = eval_env, device
+        self.env, self.eval_env, self.device = env, eval_env, device  # the envs are closed at the end or a stop
         self.expected = architecture(args, env.observation_dim, env.action_dim)  # what a checkpoint must share
         self.state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, self.expected, device)
         if self.state is None:
             return
-        self.logger = Logger(args, run_dir, self.state)
-        self.opened = (self.logger, env, eval_env)  # closed at the end or a stop
-        self.last_log, self.updates, self.losses = self.state["step"], 0, {}  # since the last --log-every line
+        self.wandb = None
+        if args.track:  # before the writer, so that W&B mirrors every TensorBoard scalar
+            import wandb  # pip install wandb
+            self.wandb = wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args),
+                                    dir=str(run_dir), resume="allow", id=run_dir.name, sync_tensorboard=True)
+        self.writer = SummaryWriter(str(run_dir))
+        if not args.resume:
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
+        fresh = ["fresh_success_rate", "fresh_return"] if args.eval_starts != "fixed" else []
+        self.eval_fields = ["phase", "step", "success_rate", "return", *fresh, "wall_time", "train_time"]
+        write_csv(run_dir / "evals.csv", self.eval_fields, self.state["eval_rows"])
+        self.started, self.trained_before = time.time(), self.state.get("train_time", 0.0)  # by earlier processes
+        self.updates, self.losses = 0, {}  # by this process; the last update's, until the --log-every line logs them
+        self.line = (self.started, self.state["step"], 0)  # (time, step, updates) at the last progress line
         self.flags, self.loss_names = None, []  # [losses] bool on the device: non-finite since the last check
         self.since = (self.state["phase"], self.state["step"])  # where the flags were last read
         self.received = None  # the signal to stop at
@@ -1193,15 +1176,32 @@ class Run:
             raise KeyboardInterrupt
         self.received = signum
 
+    def train_time(self) -> float:
+        """Seconds this run has trained (evaluations included), summed over its processes: a stop is not counted."""
+        return self.trained_before + time.time() - self.started
+
+    def scalars(self, values: dict, step: int) -> None:
+        for k, v in values.items():
+            self.writer.add_scalar(k, float(v), step)
+
     def evaluate(self, phase: str, step: int) -> None:
-        self.logger.eval(phase, step, *evaluations(self.args, self.agent.actor, self.eval_env, phase, step,
-                                                   self.device))
+        """One evaluation: on the fixed starts and (--eval-starts fresh or both) on fresh ones; NaN: not played."""
+        played = {k: v for k, v in zip(("success_rate", "return", "fresh_success_rate", "fresh_return"), evaluations(
+            self.args, self.agent.actor, self.eval_env, phase, step, self.device)) if not math.isnan(v)}
+        self.state["eval_rows"].append({"phase": phase, "step": step, **played, "wall_time": round(time.time(), 3),
+                                        "train_time": round(self.train_time(), 3)})
+        write_csv(self.run_dir / "evals.csv", self.eval_fields, self.state["eval_rows"])
+        self.scalars({f"{'offline' if phase == 'offline' else 'eval'}/{k}": v for k, v in played.items()}, step)
+        fixed = f" success {played['success_rate']:.2f}  return {played['return']:.1f}" if "return" in played else ""
+        fresh = (f"  fresh starts: success {played['fresh_success_rate']:.2f}  return {played['fresh_return']:.1f}"
+                 if "fresh_return" in played else "")
+        print(f"[{phase} {step}] eval{fixed}{fresh}", flush=True)
 
     def save(self, name: str) -> None:
         """checkpoint.pt: all that --resume needs (the online buffer and random streams too); another name (offline.pt,
         offline_{t}.pt, final.pt): the agent and what --load-offline checks. Never what a non-finite loss trained."""
         state, agent = self.state, self.agent
-        state["train_time"] = self.logger.train_time()  # over every process of the run (Table C.2)
+        state["train_time"] = self.train_time()  # over every process of the run (Table C.2)
         self.check_finite(state["phase"], state["step"])
         saved = {"agent": agent_state(agent), "algo": ALGO, "architecture": self.expected,
                  "torch_version": str(torch.__version__)}
@@ -1214,13 +1214,13 @@ class Run:
                      self.run_dir / name)
 
     def updated(self, losses: dict[str, torch.Tensor], phase: str, step: int, count: int) -> None:
-        """count gradient steps ran; the last one's losses, their non-finiteness flagged with no host sync."""
+        """The last update's losses, their non-finiteness flagged with no host sync."""
         if list(losses) != self.loss_names:  # another update function's losses: settle the last ones first
             self.check_finite(phase, step)
             self.loss_names = list(losses)
         bad = ~torch.isfinite(torch.stack([v.float() for v in losses.values()]))
         self.flags = bad if self.flags is None else self.flags | bad
-        self.losses, self.updates = losses, self.updates + count
+        self.losses, self.updates = losses, self.updates + count  # count gradient steps ran
 
     def check_finite(self, phase: str, step: int) -> None:
         if self.flags is not None and bool(self.flags.any()):  # the host sync, once per check
@@ -1231,19 +1231,26 @@ class Run:
                                 f"{last if last.exists() else 'none yet'} (continue with --resume {self.run_dir})")
         self.flags, self.since = None, (phase, step)
 
-    def log(self, phase: str, step: int, updates_left: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
-        """Every --log-every steps (and at the offline phase's end): the finite check, losses and diagnostics to
-        TensorBoard, the progress line; in between, a line every 30 s. updates_left: for the ETA."""
+    def log(self, phase: str, step: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
+        """Every --log-every steps (and at the offline phase's end): the finite check, the losses and diagnostics to
+        TensorBoard, and the progress line; in between, the line every LINE_EVERY_S. The line gives the rates since
+        the last one and the ETA at those rates (none while no update ran since it: a warm-up's steps are cheaper)."""
         total = self.args.offline_steps if phase == "offline" else self.args.online_steps
-        env_steps = step - self.last_log if phase == "online" else 0
-        if step % self.args.log_every == 0 or (phase == "offline" and step == total):
+        logged, now = step % self.args.log_every == 0 or (phase == "offline" and step == total), time.time()
+        if logged:
             self.check_finite(phase, step)
-            if self.updates:
-                self.logger.scalars({**self.losses, **(diagnostics.log(step) if diagnostics else {})}, step)
-            self.logger.progress(phase, step, total, self.updates, env_steps, updates_left)
-            self.last_log, self.updates = step, 0
-        else:
-            self.logger.tick(phase, step, total, self.updates, env_steps, updates_left)
+            self.scalars({**self.losses, **(diagnostics.log(step) if diagnostics and self.losses else {})}, step)
+            self.losses = {}
+        if logged or now - self.line[0] >= self.LINE_EVERY_S:
+            seconds, steps, updates = max(now - self.line[0], 1e-9), step - self.line[1], self.updates - self.line[2]
+            rates = {"charts/updates_per_s": updates / seconds,
+                     "charts/env_steps_per_s": steps / seconds if phase == "online" else 0.0}
+            eta = f"{(total - step) * seconds / steps / 60:.1f} min" if updates and steps else "? (no update timed yet)"
+            if logged:
+                self.scalars(rates, step)
+            print(f"[{phase} {step}/{total}] {rates['charts/updates_per_s']:.1f} updates/s  "
+                  f"{rates['charts/env_steps_per_s']:.1f} env steps/s  ETA {eta}", flush=True)
+            self.line = (now, step, self.updates)
 
     def safe_point(self, phase: str, step: int) -> None:
         """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple);
@@ -1265,7 +1272,7 @@ class Run:
         self.save("offline.pt")
         self.state.update(phase="online", step=0, episode=0)
         self.save("checkpoint.pt")
-        self.last_log, self.updates = 0, 0
+        self.line = (self.line[0], 0, self.updates)
 
     def finish(self) -> None:  # final.pt, and checkpoint.pt marked finished: a --resume has nothing to do
         self.save("final.pt")
@@ -1274,19 +1281,20 @@ class Run:
         self.close()
 
     def close(self) -> None:
-        for opened in self.opened:
+        for opened in (self.writer, self.env, self.eval_env):
             opened.close()
+        if self.wandb:
+            self.wandb.finish()
         for signum, handler in self.handlers.items():  # the handlers from before the run
             signal.signal(signum, handler)
         self.handlers = {}
 
 
 class CriticDiagnostics:
-    """--diagnostics (thesis §3.3), online: what only the loop sees, the Q-update volatility (the ensemble-mean Q on
-    an update's own batch before and after it) every --log-every steps to TensorBoard and diagnostics.csv; and actor
-    and critic snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift afterwards.
-    Volatility_t = sqrt(m_t / (1 - beta^t)), m_t = beta m_(t-1) + (1 - beta) mean_batch (Q_(t+1) - Q_t)^2, beta 0.9.
-    No random draw and no host sync per update: a run's numbers are the same with and without it."""
+    """--diagnostics (thesis §3.3), online: what only the loop sees, the Q-update volatility on an update's own batch,
+    sqrt(m_t / (1 - 0.9^t)), m_t = 0.9 m_(t-1) + 0.1 mean_batch (Q_(t+1) - Q_t)^2 (Q: the ensemble mean), to
+    TensorBoard and diagnostics.csv every --log-every steps; and actor and critic snapshots, from which
+    plots/diagnostics.py computes SQOR / SQOG and the critic shift. No random draw or host sync per update."""
 
     BETA = 0.9
 
@@ -1343,93 +1351,6 @@ def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch
     if diagnostics:
         diagnostics.after(agent, batch, q_before)
     return losses
-
-
-class Logger:
-    """TensorBoard (and W&B with --track), evals.csv and the progress line with its throughput and ETA."""
-
-    LINE_EVERY_S = 30.0  # a progress line at least this often, so that a slow run is told from a hung one
-
-    def __init__(self, args: Args, run_dir: Path, state: dict):
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.wandb = None
-        if args.track:  # before the writer, so that W&B mirrors every TensorBoard scalar
-            import wandb  # pip install wandb
-            self.wandb = wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args),
-                                    dir=str(run_dir), resume="allow", id=run_dir.name, sync_tensorboard=True)
-        self.run_dir, self.writer = run_dir, SummaryWriter(str(run_dir))
-        if not args.resume:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
-        fresh = ["fresh_success_rate", "fresh_return"] if args.eval_starts != "fixed" else []
-        self.eval_fields = ["phase", "step", "success_rate", "return", *fresh, "wall_time", "train_time"]
-        self.eval_rows = state["eval_rows"]
-        write_csv(run_dir / "evals.csv", self.eval_fields, self.eval_rows)
-        self.clock = self.log_clock = self.started = time.time()  # of the last line, of the last --log-every one
-        self.line_counts = (0, 0)  # (updates, env steps) since the --log-every line, at the last line
-        self.trained_before = state.get("train_time", 0.0)  # by the processes before this one (--resume)
-        self.costs = {"env_step": None, "update": None}  # seconds each, measured
-
-    def train_time(self) -> float:
-        """Seconds this run has trained (evaluations included), summed over its processes: a stop is not counted."""
-        return self.trained_before + time.time() - self.started
-
-    def scalars(self, values: dict, step: int) -> None:
-        for k, v in values.items():
-            self.writer.add_scalar(k, float(v), step)
-
-    def eval(self, phase: str, step: int, success: float, ret: float, fresh_success: float = math.nan,
-             fresh_return: float = math.nan) -> None:
-        """One evaluation: on the fixed starts and (--eval-starts fresh or both) on fresh ones; NaN: not played."""
-        played = {"success_rate": success, "return": ret, "fresh_success_rate": fresh_success,
-                  "fresh_return": fresh_return}
-        played = {k: v for k, v in played.items() if not math.isnan(v)}
-        self.eval_rows.append({"phase": phase, "step": step, **played, "wall_time": round(time.time(), 3),
-                               "train_time": round(self.train_time(), 3)})
-        write_csv(self.run_dir / "evals.csv", self.eval_fields, self.eval_rows)
-        self.scalars({f"{'offline' if phase == 'offline' else 'eval'}/{k}": v for k, v in played.items()}, step)
-        fixed = f" success {success:.2f}  return {ret:.1f}" if "return" in played else ""
-        fresh = f"  fresh starts: success {fresh_success:.2f}  return {fresh_return:.1f}" if "fresh_return" in played \
-            else ""
-        print(f"[{phase} {step}] eval{fixed}{fresh}", flush=True)
-
-    def tick(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int) -> None:
-        """Between --log-every lines: the progress line, on stdout only, once LINE_EVERY_S have passed."""
-        if time.time() - self.clock >= self.LINE_EVERY_S:
-            self.progress(phase, step, total, updates, env_steps, updates_left, logged=False)
-
-    def progress(self, phase: str, step: int, total: int, updates: int, env_steps: int, updates_left: int,
-                 logged: bool = True) -> float | None:
-        """The progress line: the rates since the last line and the ETA (s; None until an update is timed), env steps
-        left x their cost + updates_left x theirs, each cost timed over an interval of that kind alone (warm-up: env
-        steps; offline: updates) or net of the other. updates / env_steps: since the last --log-every line; logged:
-        this is one, whose rates over its interval are TensorBoard scalars too."""
-        now = time.time()
-        elapsed = max(now - self.clock, 1e-9)
-        new_updates, new_env_steps = updates - self.line_counts[0], env_steps - self.line_counts[1]
-        if new_env_steps and not new_updates:
-            self.costs["env_step"] = elapsed / new_env_steps
-        elif new_updates:
-            self.costs["update"] = max(elapsed - new_env_steps * (self.costs["env_step"] or 0.0), 0.0) / new_updates
-        if logged:
-            since_log = max(now - self.log_clock, 1e-9)
-            self.scalars({"charts/updates_per_s": updates / since_log, "charts/env_steps_per_s": env_steps / since_log},
-                         step)
-            self.log_clock = now
-        self.clock, self.line_counts = now, (0, 0) if logged else (updates, env_steps)
-        eta = None
-        if not updates_left or self.costs["update"] is not None:
-            env_steps_left = total - step if phase == "online" else 0
-            eta = env_steps_left * (self.costs["env_step"] or 0.0) + updates_left * (self.costs["update"] or 0.0)
-        print(f"[{phase} {step}/{total}] {new_updates / elapsed:.1f} updates/s  {new_env_steps / elapsed:.1f} env "
-              f"steps/s  ETA {'? (no update timed yet)' if eta is None else f'{eta / 60:.1f} min'}", flush=True)
-        return eta
-
-    def close(self) -> None:
-        self.writer.close()
-        if self.wandb:
-            self.wandb.finish()
 
 
 if __name__ == "__main__":

@@ -62,7 +62,9 @@ def load_offline_agent(run_dir: Path):
         checkpoint = torch.load(run_dir / "offline.pt", map_location="cpu", weights_only=True)
     except Exception as e:  # torch speaks of zip archives and pickles
         raise metrics.RunError(f"offline.pt is not a readable checkpoint ({type(e).__name__}): a partial copy?") from None
-    bad = module.non_finite_tensors(checkpoint.get("agent", {}))
+    weights = [(f"{name}.{k}", v) for name, part in checkpoint.get("agent", {}).items()
+               for k, v in (part.items() if isinstance(part, dict) else [("", part)]) if torch.is_tensor(v)]
+    bad = [name for name, v in weights if v.is_floating_point() and not torch.isfinite(v).all()]
     if bad:  # its checks would print nan: refused, as the algorithm files refuse it
         raise metrics.RunError(f"offline.pt: {len(bad)} of the agent's tensors hold NaN or inf ({', '.join(bad[:3])}): "
                                "a diverged or damaged checkpoint")

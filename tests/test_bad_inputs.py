@@ -234,7 +234,7 @@ def test_a_checkpoint_says_what_wrote_it(pretrained, tmp_path):
     refused(lambda: anchor.main(anchor.resolve_args(["--resume", str(other)])), "a checkpoint of cql.py, not of anchor.py")
     (pretrained / "config.json").write_text(json.dumps({**config, "num_critics": 4}))  # config.json edited
     refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])),
-            "does not fit this run: num_critics: checkpoint 3, this run 4 (was config.json edited")
+            "another run's checkpoint than its folder's config.json says (num_critics: checkpoint 3, config.json 4)")
 
 
 class RunsCode:
@@ -283,7 +283,7 @@ def test_a_damaged_checkpoint_is_refused_not_resumed(pretrained):
     refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])), "fails its CRC check: damaged")
     path.write_bytes(whole[: len(whole) // 2])  # a partial copy: torch's own first line
     refused(lambda: cql.read_checkpoint(path, "--resume"), "not a checkpoint this torch can read (")
-    refused(lambda: cql.read_checkpoint(pretrained, "--load-offline"), "a folder, not a checkpoint file")
+    refused(lambda: cql.read_checkpoint(pretrained, "--load-offline"), "not a checkpoint this torch can read (IsADirectoryError: ")
 
 
 def test_another_runs_checkpoint_is_refused(pointmaze_data, tmp_path):
@@ -315,7 +315,7 @@ def test_resume_never_restarts_a_run_over_its_results(pointmaze_data, tmp_path):
 @pytest.mark.parametrize("edit,says", [({"threads": "two"}, "Error parsing --threads"),
                                        ({"seed": 0.5}, "Error parsing --seed"),
                                        ({"eval_starts": "sideways"}, "invalid choice 'sideways' for argument '--eval-starts'"),
-                                       ({"critic_hidden": 16}, "critic_hidden: checkpoint [16, 16], this run [16]"),
+                                       ({"critic_hidden": 16}, "critic_hidden: checkpoint [16, 16], config.json [16]"),
                                        ({"eval_episodes": 3}, "eval_episodes: checkpoint 1, config.json 3")])
 def test_a_hand_edited_config_is_refused(pretrained, edit, says, capsys):
     """A wrong type gets tyro's own message, the file named below it; a value that parses but is not the run's is

@@ -228,25 +228,37 @@ def test_random_members():
     assert torch.equal(after, torch.rand(1))  # and nothing drawn for them
 
 
-def test_eta_counts_the_updates_after_the_warmup(tmp_path, monkeypatch):
-    """Online: 1,000 warm-up steps at 1 ms, then 2 ms per update at UTD 1. At step 2,000 of 15,000 (warm-up
-    1,000) the 13,000 steps and updates left take 13,000 x 3 ms = 39 s; the warm-up rate alone said 13 s."""
+def tiny_run(args: cql.Args) -> cql.Run:
+    """A fresh Run of args on PointMaze, as main makes it."""
+    env, eval_env = cql.make_envs(args, "minari")
+    obs_dim, act_dim, cpu = env.observation_dim, env.action_dim, torch.device("cpu")
+    agent, online_buffer = cql.make_agent(args, obs_dim, act_dim, cpu), cql.ReplayBuffer(args.online_steps, obs_dim,
+                                                                                          act_dim, cpu)
+    return cql.Run(args, Path(args.run_dir), agent, online_buffer, None, cpu, env, eval_env)
+
+
+def test_the_eta_waits_for_an_update_then_counts_the_steps_left_at_the_last_rate(tmp_path, monkeypatch, capsys):
+    """Offline, 1,000 updates in 6 s: 9,000 left, 54 s. Online at --log-every 1,000: 1,000 warm-up steps at 1 ms
+    give no ETA (a warm-up step is cheaper than the steps to come, which update); then 1,000 steps of 3 ms with an
+    update each: the 13,000 steps left take 39 s (the warm-up's rate would have said 13 s)."""
     clock = [100.0]
     monkeypatch.setattr(cql.time, "time", lambda: clock[0])
-    args = tiny_args(tmp_path)
-    Path(args.run_dir).mkdir(parents=True)
-    logger = cql.Logger(args, Path(args.run_dir), {"eval_rows": []})
-    clock[0] += 1000 * 0.001
-    assert logger.progress("online", 1000, 15_000, 0, 1000, 14_000) is None  # no update timed yet: no guess
-    clock[0] += 1000 * (0.001 + 0.002)
-    assert logger.progress("online", 2000, 15_000, 1000, 1000, 13_000) == pytest.approx(39.0)
-    # the offline phase times updates; a warm-up after it then has an ETA for the updates to come
-    offline = cql.Logger(args, Path(args.run_dir), {"eval_rows": []})
-    clock[0] += 500 * 0.004
-    assert offline.progress("offline", 500, 1000, 500, 0, 500) == pytest.approx(2.0)
-    clock[0] += 100 * 0.001
-    assert offline.progress("online", 100, 1000, 0, 100, 800) == pytest.approx(900 * 0.001 + 800 * 0.004)
-    logger.close(), offline.close()
+    run = tiny_run(tiny_args(tmp_path, offline_steps=10_000, online_steps=15_000, log_every=1000))
+    capsys.readouterr()
+    loss = {"loss": torch.zeros(())}
+    clock[0] += 6.0
+    run.updated(loss, "offline", 1000, 1000)
+    run.log("offline", 1000)
+    assert "[offline 1000/10000] 166.7 updates/s  0.0 env steps/s  ETA 0.9 min" in capsys.readouterr().out
+    run.end_offline()
+    clock[0] += 1.0
+    run.log("online", 1000)
+    assert "[online 1000/15000] 0.0 updates/s  1000.0 env steps/s  ETA ? (no update timed yet)" in capsys.readouterr().out
+    clock[0] += 3.0
+    run.updated(loss, "online", 2000, 1000)
+    run.log("online", 2000)
+    assert "ETA 0.7 min" in capsys.readouterr().out  # 39 s
+    run.close()
 
 
 def test_a_progress_line_comes_every_30_s(tmp_path, monkeypatch, capsys):
@@ -254,24 +266,24 @@ def test_a_progress_line_comes_every_30_s(tmp_path, monkeypatch, capsys):
     step, the rate since the last line and the ETA; TensorBoard gets its scalars at the --log-every line only."""
     clock = [100.0]
     monkeypatch.setattr(cql.time, "time", lambda: clock[0])
-    logger = cql.Logger(tiny_args(tmp_path), tmp_path, {"eval_rows": []})
+    run = tiny_run(tiny_args(tmp_path, offline_steps=100, log_every=60))
     logged = []
-    monkeypatch.setattr(logger, "scalars", lambda values, step: logged.append((step, values)))
+    monkeypatch.setattr(run, "scalars", lambda values, step: logged.append((step, values)))
+    capsys.readouterr()
     lines = {}
     for step in range(1, 61):
         clock[0] += 2.0
-        if step < 60:
-            logger.tick("offline", step, 100, step, 0, 100 - step)
-        else:
-            logger.progress("offline", step, 100, step, 0, 100 - step)
+        run.updated({"loss": torch.zeros(())}, "offline", step, 1)
+        run.log("offline", step)
         out = capsys.readouterr().out
         if out:
             lines[step] = out
     assert list(lines) == [15, 30, 45, 60]  # at 30 s, 60 s, 90 s, then the --log-every line
     assert "[offline 15/100]" in lines[15] and "0.5 updates/s" in lines[15] and "ETA 2.8 min" in lines[15]
     assert "0.5 updates/s" in lines[60] and "ETA 1.3 min" in lines[60]
-    assert [step for step, _ in logged] == [60] and logged[0][1]["charts/updates_per_s"] == pytest.approx(0.5)
-    logger.close()
+    assert [step for step, _ in logged] == [60, 60] and logged[0][1] == {"loss": torch.zeros(())}
+    assert logged[1][1]["charts/updates_per_s"] == pytest.approx(0.5)
+    run.close()
 
 
 def test_progress_lines_between_log_lines_change_no_number(pointmaze_data, tmp_path, monkeypatch, capsys):
@@ -279,7 +291,7 @@ def test_progress_lines_between_log_lines_change_no_number(pointmaze_data, tmp_p
 
     run = cql.main(tiny_args(tmp_path, "quiet"))
     quiet = capsys.readouterr().out
-    monkeypatch.setattr(cql.Logger, "LINE_EVERY_S", 0.0)  # a line at every step
+    monkeypatch.setattr(cql.Run, "LINE_EVERY_S", 0.0)  # a line at every step
     chatty = cql.main(tiny_args(tmp_path, "chatty"))
     assert capsys.readouterr().out.count("updates/s") > quiet.count("updates/s") + 100
     assert agent_hash(str(run / "final.pt")) == agent_hash(str(chatty / "final.pt"))

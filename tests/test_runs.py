@@ -69,16 +69,6 @@ def test_a_run_directory_holds_one_run(pointmaze_data, tmp_path, algo, monkeypat
         module.main(tiny_args(module, tmp_path, "mine"))
 
 
-def test_a_run_directory_that_cannot_be_made_is_one_line(pointmaze_data, tmp_path):
-    """Under a file (or read-only, or ...): the OS's reason in one line, and nothing written."""
-    import cql
-
-    (tmp_path / "a-file").write_text("")
-    with pytest.raises(SystemExit, match="the run directory .*a-file/run cannot be made: Not a directory") as made:
-        cql.main(dataclasses.replace(tiny_args(cql, tmp_path), run_dir=str(tmp_path / "a-file" / "run")))
-    assert made.value.code == 2 and (tmp_path / "a-file").read_text() == ""
-
-
 def test_a_second_process_on_a_run_directory_is_refused(pointmaze_data, tmp_path):
     """This process ran there and holds the lock, as a live run does: another start or --resume is refused before its
     dataset loads; once the lock is free, --resume goes on."""
