@@ -668,7 +668,7 @@ def main(args: Args) -> Path:
     # task and data (a --load-offline checkpoint is read first: a wrong file is refused before the data loads)
     offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM)  # None without one
     offline = load_offline_data(args)
-    env, eval_env = make_envs(args, offline.layout)
+    env, eval_env = data.make_envs(args, offline.layout, torch.get_num_threads())
     obs_dim, act_dim = env.observation_dim, env.action_dim
     offline_buffer = ReplayBuffer.from_offline(offline, device)
     print(f"[{ALGO}] {args.env}: {len(offline)} offline transitions from {offline.source}, obs {obs_dim}, "
@@ -927,8 +927,7 @@ def write_atomic(content: bytes | str | dict, path: Path) -> None:
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fields)
+    writer = csv.DictWriter(text := io.StringIO(), fields)
     writer.writeheader()
     writer.writerows(rows)
     write_atomic(text.getvalue(), path)
@@ -1116,16 +1115,6 @@ def load_offline_data(args: Args) -> data.OfflineData:
         return data.load_dataset(args.env, args.dataset)
     except data.DatasetError as e:
         refuse(str(e))
-
-
-def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers, one episode each at least)."""
-    maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
-    workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
-    if workers > args.eval_episodes:
-        print(f"[{ALGO}] --eval-envs {workers}: {args.eval_episodes} workers, one per evaluation episode", flush=True)
-        workers = args.eval_episodes
-    return data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(args.env, layout, workers, **maze)
 
 
 class Run:

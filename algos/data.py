@@ -467,6 +467,17 @@ def make_eval_env(task_name: str, layout: str, num_envs: int, start_cell=None, g
     return VectorEvalEnv(task_name, layout, num_envs, start_cell, goal_cell)
 
 
+def make_envs(args, layout: str, threads: int):
+    """A run's training env and evaluation env from its flags (args: an algorithm file's Args): --eval-envs workers,
+    or default_eval_envs' for threads torch threads; one episode each at least, said in one line when capped."""
+    maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
+    workers = args.eval_envs or default_eval_envs(args.eval_episodes, threads)
+    if workers > args.eval_episodes:
+        print(f"[data] --eval-envs {workers}: {args.eval_episodes} workers, one per evaluation episode", flush=True)
+        workers = args.eval_episodes
+    return make_env(args.env, layout, train=True, **maze), make_eval_env(args.env, layout, workers, **maze)
+
+
 # ---- offline data ----
 @dataclass
 class OfflineData:

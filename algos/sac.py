@@ -502,7 +502,7 @@ def main(args: Args) -> Path:
     np.random.seed(args.seed)
 
     # task (no dataset: SAC learns from scratch, on the env's own observation layout)
-    env, eval_env = make_envs(args, "minari")
+    env, eval_env = data.make_envs(args, "minari", torch.get_num_threads())
     obs_dim, act_dim = env.observation_dim, env.action_dim
     print(f"[{ALGO}] {args.env}: online from scratch, obs {obs_dim}, act {act_dim}, device {device}, "
           f"run dir {run_dir}", flush=True)
@@ -750,8 +750,7 @@ def write_atomic(content: bytes | str | dict, path: Path) -> None:
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fields)
+    writer = csv.DictWriter(text := io.StringIO(), fields)
     writer.writeheader()
     writer.writerows(rows)
     write_atomic(text.getvalue(), path)
@@ -917,16 +916,6 @@ def lengthen(args: Args, run_dir: Path, state: dict) -> None:
         refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
     write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
     print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
-
-
-def make_envs(args: Args, layout: str) -> tuple[data.TaskEnv, data.TaskEnv | data.VectorEvalEnv]:
-    """The training env and the evaluation env (--eval-envs workers, one episode each at least)."""
-    maze = dict(start_cell=args.maze_start, goal_cell=args.maze_goal)
-    workers = args.eval_envs or data.default_eval_envs(args.eval_episodes, torch.get_num_threads())
-    if workers > args.eval_episodes:
-        print(f"[{ALGO}] --eval-envs {workers}: {args.eval_episodes} workers, one per evaluation episode", flush=True)
-        workers = args.eval_episodes
-    return data.make_env(args.env, layout, train=True, **maze), data.make_eval_env(args.env, layout, workers, **maze)
 
 
 class Run:

@@ -230,7 +230,7 @@ def test_random_members():
 
 def tiny_run(args: cql.Args) -> cql.Run:
     """A fresh Run of args on PointMaze, as main makes it."""
-    env, eval_env = cql.make_envs(args, "minari")
+    env, eval_env = data.make_envs(args, "minari", 1)
     obs_dim, act_dim, cpu = env.observation_dim, env.action_dim, torch.device("cpu")
     agent, online_buffer = cql.make_agent(args, obs_dim, act_dim, cpu), cql.ReplayBuffer(args.online_steps, obs_dim,
                                                                                           act_dim, cpu)

@@ -200,5 +200,5 @@ def test_more_eval_workers_than_episodes_are_capped(tmp_path, monkeypatch, capsy
     made = {}
     monkeypatch.setattr(data, "make_eval_env", lambda task, layout, workers, **maze: made.setdefault("workers", workers))
     args = dataclasses.replace(tiny_args(cql, tmp_path), eval_envs=64, eval_episodes=2)
-    cql.make_envs(args, "minari")
+    data.make_envs(args, "minari", 2)
     assert made["workers"] == 2 and "--eval-envs 64: 2 workers, one per evaluation episode" in capsys.readouterr().out
