@@ -1086,7 +1086,9 @@ class Run:
         self.env, self.eval_env, self.device = env, eval_env, device  # the envs are closed at the end or a stop
         self.expected = architecture(args, env.observation_dim, env.action_dim)  # what a checkpoint must share
         self.state = restore_or_start(args, run_dir, agent, online_buffer, offline_checkpoint, self.expected, device)
-        if self.state is None:
+        if self.state is None:  # it had finished: nothing to run
+            env.close()
+            eval_env.close()
             return
         self.wandb = None
         if args.track:  # before the writer, so that W&B mirrors every TensorBoard scalar
