@@ -816,8 +816,7 @@ def flag_domains() -> dict[str, str]:
 
 
 def check_flags(args: Args) -> None:
-    """Every numeric flag in its domain (each value of a tuple, which is not empty), the maze cells free ones, and the
-    flags that must agree with each other."""
+    """Every numeric flag in its domain (each of a tuple's values; none empty), free maze cells, flags that agree."""
     for name, domain in flag_domains().items():
         value, flag, (test, allowed) = getattr(args, name), f"--{name.replace('_', '-')}", DOMAIN_TESTS[domain]
         if value == ():
@@ -967,8 +966,7 @@ def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
 
 
 def check_run_dir(args: Args) -> Path:
-    """The run directory (--resume, --run-dir or a new one under runs/), checked before anything loads: a live run's
-    refused, and a --run-dir holding files (a run never deletes anything: rm -r it to start again)."""
+    """The run directory (--resume, --run-dir or a new one under runs/), checked before anything loads."""
     run_dir = Path(args.resume or args.run_dir or f"runs/{args.env}__{ALGO}__s{args.seed}__{int(time.time())}-"
                    f"{os.getpid()}")  # two started in one second differ
     if any(len(part.encode()) > 255 for part in run_dir.parts):
@@ -987,8 +985,7 @@ def check_run_dir(args: Args) -> Path:
 
 
 def lock_run_dir(run_dir: Path) -> None:
-    """Makes the run directory and holds its lock (flock on run.lock) while this process lives: a second process on
-    the run (the same command twice, a sweep relaunched beside an orphan) is refused."""
+    """Makes the run directory and holds its run.lock (flock) while this process lives: a second process is refused."""
     if run_dir.resolve() in HELD_LOCKS:
         return
     run_dir.mkdir(parents=True, exist_ok=True)  # read-only, under a file, ...: the OS's error says which
@@ -1037,9 +1034,8 @@ def load_agent_state(agent: Agent, state: dict) -> None:
 
 
 def read_checkpoint(path: Path | str, flag: str) -> dict:
-    """A checkpoint read to the CPU, or a one-line refusal naming the file: damaged (a member failing its CRC); not a
-    torch archive (torch's or the OS's message); holding more than tensors and plain values (weights_only: unpickling
-    an object could run code, and checkpoints are passed around); NaN or inf weights (a diverged run)."""
+    """A checkpoint read to the CPU, or a one-line refusal naming the file: damaged, not a torch archive, holding a
+    pickled object (weights_only: unpickling could run code, and checkpoints are shared), NaN or inf weights."""
     try:
         with zipfile.ZipFile(path) as archive:
             damaged = archive.testzip()  # the first member whose CRC does not match
@@ -1094,9 +1090,8 @@ def check_same_run(checkpoint: dict, path: Path, args: Args) -> None:
 
 def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                      offline_checkpoint: dict | None, expected: dict, device: torch.device) -> dict | None:
-    """The run's state at its start: an interrupted run's from its checkpoint.pt (the agent, the online buffer, the
-    random streams), else a fresh one, from the --load-offline agent if any; None when the run had finished. The run
-    directory is made (and locked) only now: a start refused on bad input leaves none behind."""
+    """The run's state: an interrupted run's from its checkpoint.pt, else a fresh one (from the --load-offline agent if
+    any); None when the run had finished. The directory is made only now: a refused start leaves none behind."""
     if offline_checkpoint is not None:
         check_architecture(offline_checkpoint, args.load_offline, expected)
     lock_run_dir(run_dir)
@@ -1154,10 +1149,9 @@ class Run:
     """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished), then
     updated() after each update, log() each step, evaluate(), safe_point() where it may stop, save(name),
     end_offline(), finish(); it writes TensorBoard (W&B with --track), evals.csv and the progress line. A non-finite
-    loss stops it (updated() ORs each loss's non-finiteness into flags on the device, read at each --log-every line
-    and save: no host sync per update). SIGTERM (Slurm's preemption), SIGUSR1 (sbatch --signal=USR1@120) and SIGINT
-    stop it at the next safe point (offline: after an update; online: at an episode's end, as an env's state is not
-    saved) with checkpoint.pt written and exit status 128 + the signal's number; --resume goes on from there."""
+    loss stops it, read from flags on the device at each --log-every line and save (no host sync per update).
+    SIGTERM (Slurm's preemption), SIGUSR1 and SIGINT stop it at the next safe point (offline: after an update; online:
+    at an episode's end, as an env's state is not saved) with checkpoint.pt written and exit status 128 + signal."""
 
     LINE_EVERY_S = 30.0  # a progress line at least this often, so that a slow run is told from a hung one
 
@@ -1256,9 +1250,9 @@ class Run:
         self.flags, self.since = None, (phase, step)
 
     def log(self, phase: str, step: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
-        """Every --log-every steps (and at the offline phase's end): the finite check, the losses and diagnostics to
-        TensorBoard, and the progress line; in between, the line every LINE_EVERY_S. The line gives the rates since
-        the last one and the ETA at those rates (none while no update ran since it: a warm-up's steps are cheaper)."""
+        """Every --log-every steps (and at the offline end): the finite check, losses to TensorBoard, the progress line
+        (rates since the last one, the ETA at them: none while no update ran, a warm-up step being cheaper); between,
+        the line every LINE_EVERY_S."""
         total = self.args.offline_steps if phase == "offline" else self.args.online_steps
         logged, now = step % self.args.log_every == 0 or (phase == "offline" and step == total), time.time()
         if logged:
@@ -1277,8 +1271,7 @@ class Run:
             self.line = (now, step, self.updates)
 
     def safe_point(self, phase: str, step: int) -> None:
-        """checkpoint.pt on the --checkpoint-every schedule (online: at the first episode end past each multiple);
-        if a signal came, checkpoint.pt and the exit."""
+        """checkpoint.pt every --checkpoint-every steps (online: at the episode end past it); on a signal, and exit."""
         every, state = self.args.checkpoint_every, self.state
         if phase == "offline" and step % every == 0 and step < self.args.offline_steps:
             self.save("checkpoint.pt")
