@@ -2,10 +2,8 @@
 
 import csv
 import dataclasses
-import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +13,7 @@ import torch
 import cql
 import data
 import conftest
-from conftest import HANG_S, ROOT, TINY
+from conftest import HANG_S, ROOT
 from test_data import write_minari_for
 
 def tiny_args(tmp_path, name="run", **overrides) -> cql.Args:
