@@ -115,8 +115,7 @@ class Args:
     """offline gradient steps between kept offline checkpoints offline_{step}.pt, each loadable with
     --load-offline: fine-tuning from policies of different quality (thesis Fig. 5.6); 0: offline.pt only"""
     diagnostics: bool = False
-    """online: log the Q-update volatility every --log-every steps to diagnostics.csv; keep actor and critic
-    snapshots, from which plots/diagnostics.py computes SQOR / SQOG and the critic shift (Eq. 3.5's KL)"""
+    """online: Q-update volatility to diagnostics.csv, and snapshots for plots/diagnostics.py (SQOR, SQOG)"""
     snapshot_every: PosInt = 1_000  # with --diagnostics: online steps between snapshots diagnostics/step_t.pt
     snapshot_until: NonNegInt = 30_000  # with --diagnostics: the last online step with a snapshot (the 30K)
     # CQL SPECIFIC
@@ -603,13 +602,15 @@ def set_learning_rates(agent: Agent, actor_lr: float, critic_lr: float) -> None:
             group["lr"] = lr
 
 
-def frozen_critic(agent: Agent, offline_path: Path, device: torch.device) -> CriticEnsemble:
-    """The offline critic Q_off of Eq. 3.5, frozen: a copy (no RNG draw, as for pi_off) loaded from the
-    offline checkpoint."""
-    critic = copy.deepcopy(agent.critic).requires_grad_(False)
-    offline = torch.load(offline_path, map_location=device, weights_only=True)
+def critic_shift_terms(args: Args, agent: Agent, run_dir: Path, act_dim: int,
+                       device: torch.device) -> tuple[CriticEnsemble, torch.Tensor] | None:
+    """Eq. 3.5's fixed terms with --critic-shift-alpha > 0 (else None): Q_off, frozen, and fixed actions."""
+    if args.critic_shift_alpha == 0:
+        return None
+    critic = copy.deepcopy(agent.critic).requires_grad_(False)  # a copy: no RNG draw, as for pi_off
+    offline = torch.load(args.load_offline or run_dir / "offline.pt", map_location=device, weights_only=True)
     critic.load_state_dict(offline["agent"]["critic"])
-    return critic
+    return critic, fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device)
 
 
 def fixed_shift_actions(num_actions: int, act_dim: int, seed: int, device: torch.device) -> torch.Tensor:
@@ -723,7 +724,7 @@ def main(args: Args) -> Path:
 
     # task and data (a --load-offline checkpoint is read first: a wrong file is refused before the data loads)
     offline_checkpoint = load_offline_checkpoint(args.load_offline, STARTS_FROM)  # None without one
-    offline = load_offline_data(args)
+    offline = data.load_dataset(args.env, args.dataset)  # missing or malformed: a one-line DatasetError
     env, eval_env = data.make_envs(args, offline.layout, torch.get_num_threads())
     obs_dim, act_dim = env.observation_dim, env.action_dim
     offline_buffer = ReplayBuffer.from_offline(offline, device)
@@ -758,7 +759,7 @@ def main(args: Args) -> Path:
 
     # online phase: warm-up with the frozen pretrained policy, then UTD updates from the online buffer only
     set_learning_rates(agent, args.online_actor_lr or args.actor_lr, args.online_critic_lr or args.critic_lr)
-    critic_shift, diagnostics = critic_shift_and_diagnostics(args, agent, run_dir, state, act_dim, device)
+    critic_shift = critic_shift_terms(args, agent, run_dir, act_dim, device)  # None: no Eq. 3.5 penalty
     # pi_off, frozen: a copy rather than a new Actor, whose initialisation would draw from the RNG that a
     # resumed run has just restored (its random stream would then depart from the uninterrupted run's)
     offline_actor = copy.deepcopy(agent.actor).requires_grad_(False)
@@ -773,8 +774,7 @@ def main(args: Args) -> Path:
         step = state["step"]
         if step % args.eval_every == 0:
             run.evaluate("online", step)
-        if diagnostics:
-            diagnostics.snapshot(agent, step)
+        run.snapshot(step)  # --diagnostics: actor and critic at this step
         action = policy_action(agent.actor, obs, device) if next_action is None else next_action
         next_obs, reward, terminated, truncated, _ = env.step(action)
         # time-limit ends are not terminal: they are bootstrapped
@@ -790,14 +790,14 @@ def main(args: Args) -> Path:
             if args.kl_schedule != "adaptive":
                 kl_weight.fill_(kl_weight_schedule(step, args))
             batch = mixed_batch(online_buffer, offline_buffer, args.batch_size * args.utd, args.offline_ratio)
-            losses = diagnosed(diagnostics, online_update, agent, batch, args.alpha_on, args, critic_shift,
+            losses = diagnosed(run, online_update, agent, batch, args.alpha_on, args, critic_shift,
                                offline_actor=offline_actor, kl_weight=kl_weight)
             run.updated(losses, "online", step, args.utd)
             if args.kl_schedule == "adaptive":
                 kl_weight = adaptive_kl_weight(kl_weight, losses["anchor/kl"], step, args)
             state["kl_weight"] = kl_weight
         # TensorBoard and the progress line every --log-every steps, a line every 30 s between
-        run.log("online", step, diagnostics)
+        run.log("online", step)
         if terminated or truncated:
             state["episode"] += 1
             run.safe_point("online", step)  # checkpoint.pt past each --checkpoint-every; a SIGTERM stops here
@@ -827,7 +827,6 @@ DOMAIN_TESTS = {  # a numeric flag's domain, written on its type in Args: (test 
     "in (0, 1)": (lambda v: 0 < v < 1, "in (0, 1)"), "in [0, 1)": (lambda v: 0 <= v < 1, "in [0, 1)")}
 RESUME_FLAGS = {"resume", "device", "threads", "online_steps", "checkpoint_every", "log_every", "track",
                 "wandb_project"}  # what --resume may change (the rest is the run: in config.json and checkpoint.pt)
-ALGO_FILES = ("cql", "anchor", "calql", "wsrl", "porl", "iql", "sac")
 RETIRED_FLAGS = ("overwrite",)  # in the config.json of runs of earlier versions, ignored on --resume
 HELD_LOCKS: dict[Path, object] = {}  # run directory -> its run.lock, flock-ed by this process while it lives
 
@@ -879,9 +878,9 @@ def resolve_args(argv: list[str] | None = None) -> Args:
     argv = sys.argv[1:] if argv is None else list(argv)
     envs = [a[6:] if a.startswith("--env=") else argv[k + 1] for k, a in enumerate(argv)
             if a.startswith("--env=") or (a == "--env" and k + 1 < len(argv))]
-    if (envs or [Args.env])[-1] not in data.TASKS:  # the last one, as tyro takes it
-        refuse(data.unknown_task(envs[-1]))
-    args = parse_flags(argv, preset((envs or [Args.env])[-1]))
+    if (env := (envs or [Args.env])[-1]) not in data.TASKS:  # the last one, as tyro takes it
+        refuse(data.unknown_task(env))
+    args = parse_flags(argv, preset(env))
     if not args.resume:
         return args
     try:
@@ -889,9 +888,8 @@ def resolve_args(argv: list[str] | None = None) -> Args:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         config = None
     if not (isinstance(config, dict) and config.get("algo") == ALGO and str(config.get("env")) in data.TASKS):
-        other = config.get("algo") if isinstance(config, dict) and config.get("algo") in ALGO_FILES else None
         refuse(f"--resume {args.resume}: no config.json there that a run of {ALGO}.py wrote" + (
-            f" (a run of {other}.py: continue it with python algos/{other}.py --resume {args.resume})" if other else ""))
+            f" (its algo: {config['algo']})" if isinstance(config, dict) and "algo" in config else ""))
     flags = [part for k, v in config.items() if k not in ("algo", *RETIRED_FLAGS) for part in (  # None: tyro's "None"
         [f"--{'' if v else 'no-'}{k.replace('_', '-')}"] if isinstance(v, bool) else
         [f"--{k.replace('_', '-')}", *map(str, v if isinstance(v, list) else [v])])]
@@ -934,11 +932,9 @@ def torch_device(args: Args) -> torch.device:
               "threads spin when idle (OMP_WAIT_POLICY=ACTIVE): runs sharing cores slow each other down 20x or more; "
               "give each --threads C/R, or set OMP_WAIT_POLICY=PASSIVE", flush=True)
     name = args.device if args.device != "auto" else "cuda" if torch.cuda.is_available() else "cpu"
-    if not re.fullmatch(r"cpu|cuda(:\d+)?", name):
-        refuse(f"--device {args.device}: not a torch device this project runs on (auto, cpu, cuda, cuda:N)")
-    if name != "cpu" and (torch.device(name).index or 0) >= (count := torch.cuda.device_count()):  # 0 without CUDA
-        refuse(f"--device {args.device}: this machine has {count or 'no'} CUDA device(s) torch can use "
-               f"({'numbered from 0' if count else 'pass --device cpu or auto'})")
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", name) or name != "cpu" and int(name[5:] or 0) >= torch.cuda.device_count():
+        refuse(f"--device {args.device}: not a device here (auto, cpu or cuda:N; torch sees "
+               f"{torch.cuda.device_count() or 'no'} CUDA device(s) on this machine)")
     return torch.device(name)
 
 
@@ -1048,7 +1044,7 @@ def architecture(args: Args, obs_dim: int, act_dim: int) -> dict:
 def run_identity(args: Args) -> dict:
     """The settings that make a run this one, as JSON holds them: checkpoint.pt records them for --resume to compare."""
     skip = RESUME_FLAGS | {"run_dir", *RETIRED_FLAGS}
-    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(args).items() if k not in skip}))
+    return json.loads(json.dumps({"algo": ALGO, **{k: v for k, v in dataclasses.asdict(args).items() if k not in skip}}))
 
 
 def agent_state(agent: Agent) -> dict:
@@ -1058,15 +1054,12 @@ def agent_state(agent: Agent) -> dict:
     return state
 
 
-def load_agent_state(agent: Agent, state: dict) -> None:
-    try:  # --resume: a checkpoint of other sizes (one of an older version records no run) is refused here
-        for k, m in agent.modules().items():
-            m.load_state_dict(state[k])
-        with torch.no_grad():
-            agent.temperature_param.copy_(state["temperature_param"])
-            agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
-    except (KeyError, RuntimeError, ValueError) as e:
-        refuse(f"the checkpoint's networks do not fit this run's ({str(e).strip().splitlines()[0][:160]})")
+def load_agent_state(agent: Agent, state: dict) -> None:  # of a checkpoint of this architecture (restore_or_start)
+    for k, m in agent.modules().items():
+        m.load_state_dict(state[k])
+    with torch.no_grad():
+        agent.temperature_param.copy_(state["temperature_param"])
+        agent.cql_multiplier_param.copy_(state["cql_multiplier_param"])
 
 
 def read_checkpoint(path: Path | str, flag: str) -> dict:
@@ -1106,37 +1099,27 @@ def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> d
     return checkpoint
 
 
-def check_architecture(checkpoint: dict, path: Path | str, expected: dict) -> None:
-    """--load-offline: a checkpoint of the run's architecture, or a refusal."""
-    if mismatches := [f"{k}: checkpoint {checkpoint['architecture'].get(k)!r}, this run {v!r}"
-                      for k, v in expected.items() if checkpoint["architecture"].get(k) != v]:
-        refuse(f"--load-offline {path} does not fit this run: {'; '.join(mismatches)} (pass the matching flags)")
-
-
-def check_same_run(checkpoint: dict, path: Path, args: Args) -> None:
-    """--resume: checkpoint.pt is this file's and the run's own (a setting one side lacks is skipped)."""
-    if checkpoint.get("algo") not in (None, ALGO):
-        refuse(f"--resume: {path} is a checkpoint of {checkpoint['algo']}.py, not of {ALGO}.py (copied from elsewhere?)")
-    saved, mine = checkpoint.get("run") or {}, run_identity(args)
-    if differ := [k for k in sorted(set(saved) & set(mine)) if saved[k] != mine[k]]:
-        refuse(f"--resume: {path} is another run's checkpoint than its folder's config.json says ("
-               + "; ".join(f"{k}: checkpoint {saved[k]!r}, config.json {mine[k]!r}" for k in differ[:3])
-               + "): copied from another run, or config.json edited? put that run's own files back, or start again")
-
-
 def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                      offline_checkpoint: dict | None, expected: dict, device: torch.device) -> dict | None:
-    """The run's state: an interrupted run's from its checkpoint.pt, else a fresh one (from the --load-offline agent if
-    any); None when the run had finished. The directory is made only now: a refused start leaves none behind."""
-    if offline_checkpoint is not None:
-        check_architecture(offline_checkpoint, args.load_offline, expected)
+    """The run's state: an interrupted run's from its checkpoint.pt (the run's own), else a fresh one (from the
+    --load-offline agent if any); None when the run had finished. --resume --online-steps lengthens an unfinished run.
+    The directory is made only now (a --resume's is locked already): a refused start leaves none behind."""
+    path = run_dir / "checkpoint.pt"
+    checkpoint = read_checkpoint(path, "--resume") if args.resume and path.exists() else None
+    for loaded, flag in ((offline_checkpoint, f"--load-offline {getattr(args, 'load_offline', None)}"),  # sac.py: none
+                         (checkpoint, f"--resume {path}")):
+        if loaded is not None and (mismatches := [f"{k}: checkpoint {loaded['architecture'].get(k)!r}, this run {v!r}"
+                                                  for k, v in expected.items() if loaded["architecture"].get(k) != v]):
+            refuse(f"{flag} does not fit this run: {'; '.join(mismatches)} (pass the matching flags)")
     lock_run_dir(run_dir)
     state = {"phase": "offline" if hasattr(args, "offline_steps") else "online", "step": 0, "episode": 0,
              "eval_rows": []}  # sac.py has no offline phase
-    path = run_dir / "checkpoint.pt"
-    checkpoint = read_checkpoint(path, "--resume") if args.resume and path.exists() else None
-    if checkpoint is not None:
-        check_same_run(checkpoint, path, args)
+    if checkpoint is not None:  # the run's own: a setting one side lacks (an older checkpoint's) is skipped
+        saved, mine = {"algo": checkpoint.get("algo", ALGO), **(checkpoint.get("run") or {})}, run_identity(args)
+        if differ := [k for k in sorted(set(saved) & set(mine)) if saved[k] != mine[k]]:
+            refuse(f"--resume: {path} is another run's checkpoint than its folder's config.json says (" + "; ".join(
+                f"{k}: checkpoint {saved[k]!r}, config.json {mine[k]!r}" for k in differ[:3]) + "): copied from "
+                "another run, or config.json edited? put that run's own files back, or start again")
         state = checkpoint["state"]
         load_agent_state(agent, checkpoint["agent"])
         online_buffer.load_state_dict(checkpoint["online_buffer"])
@@ -1150,8 +1133,12 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
         refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
     else:
         write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
-    if args.resume:
-        lengthen(args, run_dir, state)
+    if args.resume and not state.get("finished") and (config := json.loads((run_dir / "config.json").read_text()))[
+            "online_steps"] != args.online_steps:
+        if args.online_steps < (reached := state["step"] if state["phase"] != "offline" else 0):
+            refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
+        write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
+        print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
     if checkpoint is None and offline_checkpoint is not None:
         load_agent_state(agent, offline_checkpoint["agent"])
         state.update(phase="online")
@@ -1162,34 +1149,15 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
     return state
 
 
-def lengthen(args: Args, run_dir: Path, state: dict) -> None:
-    """--resume --online-steps: an unfinished run goes on to the new length as if it had started with it."""
-    config = json.loads((run_dir / "config.json").read_text())
-    if config["online_steps"] == args.online_steps or state.get("finished"):
-        return
-    if args.online_steps < (reached := state["step"] if state["phase"] != "offline" else 0):
-        refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
-    write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
-    print(f"[{ALGO}] --online-steps {config['online_steps']} -> {args.online_steps} (config.json updated)", flush=True)
-
-
-def load_offline_data(args: Args) -> data.OfflineData:
-    """The task's offline dataset (or --dataset); a missing or malformed one refused in one line saying how to fix it."""
-    try:
-        return data.load_dataset(args.env, args.dataset)
-    except data.DatasetError as e:
-        refuse(str(e))
-
-
 class Run:
-    """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished), then
-    updated() after each update, log() each step, evaluate(), safe_point() where it may stop, save(name),
-    end_offline(), finish(); it writes TensorBoard (W&B with --track), evals.csv and the progress line. A non-finite
-    loss stops it, read from flags on the device at each --log-every line and save (no host sync per update).
-    SIGTERM (Slurm's preemption), SIGUSR1 and SIGINT stop it at the next safe point (offline: after an update; online:
-    at an episode's end, as an env's state is not saved) with checkpoint.pt written and exit status 128 + signal."""
+    """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished); it writes
+    TensorBoard (W&B with --track), evals.csv and the progress line. A non-finite loss stops it, read from flags on the
+    device at each --log-every line and save (no host sync per update). SIGTERM (Slurm's preemption), SIGUSR1 and
+    SIGINT stop it at the next safe point (offline: after an update; online: at an episode's end, as an env's state is
+    not saved) with checkpoint.pt written and exit status 128 + signal."""
 
     LINE_EVERY_S = 30.0  # a progress line at least this often, so that a slow run is told from a hung one
+    VOLATILITY_BETA = 0.9  # --diagnostics: the decay of the Q-update volatility's EMA (diagnosed)
 
     def __init__(self, args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                  offline_checkpoint: dict | None, device: torch.device, env: data.TaskEnv,
@@ -1224,6 +1192,10 @@ class Run:
         self.received = None  # the signal to stop at
         self.handlers = {s: signal.signal(s, self.stop_requested) for s in (signal.SIGTERM, signal.SIGUSR1,
                                                                              signal.SIGINT)}
+        if args.diagnostics:  # the volatility's EMA and rows (diagnostics.csv is rewritten whole, as evals.csv)
+            self.state.update(volatility_ema=self.state.get("volatility_ema", torch.zeros(())).to(device),
+                              volatility_updates=self.state.get("volatility_updates", 0),
+                              diagnostics_rows=self.state.get("diagnostics_rows", []))
 
     def stop_requested(self, signum: int, frame) -> None:
         if signum == signal.SIGINT and self.received == signal.SIGINT:  # a second Ctrl-C: at once, no checkpoint
@@ -1246,10 +1218,7 @@ class Run:
                                         "train_time": round(self.train_time(), 3)})
         write_csv(self.run_dir / "evals.csv", self.eval_fields, self.state["eval_rows"])
         self.scalars({f"{'offline' if phase == 'offline' else 'eval'}/{k}": v for k, v in played.items()}, step)
-        fixed = f" success {played['success_rate']:.2f}  return {played['return']:.1f}" if "return" in played else ""
-        fresh = (f"  fresh starts: success {played['fresh_success_rate']:.2f}  return {played['fresh_return']:.1f}"
-                 if "fresh_return" in played else "")
-        print(f"[{phase} {step}] eval{fixed}{fresh}", flush=True)
+        print(f"[{phase} {step}] eval " + "  ".join(f"{k} {v:.2f}" for k, v in played.items()), flush=True)
 
     def save(self, name: str) -> None:
         """checkpoint.pt: all that --resume needs (the online buffer and random streams too); another name (offline.pt,
@@ -1285,7 +1254,7 @@ class Run:
                                 f"{last if last.exists() else 'none yet'} (continue with --resume {self.run_dir})")
         self.flags, self.since = None, (phase, step)
 
-    def log(self, phase: str, step: int, diagnostics: "CriticDiagnostics | None" = None) -> None:
+    def log(self, phase: str, step: int) -> None:
         """Every --log-every steps (and at the offline end): the finite check, losses to TensorBoard, the progress line
         (rates since the last one, the ETA at them: none while no update ran, a warm-up step being cheaper); between,
         the line every LINE_EVERY_S."""
@@ -1293,7 +1262,7 @@ class Run:
         logged, now = step % self.args.log_every == 0 or (phase == "offline" and step == total), time.time()
         if logged:
             self.check_finite(phase, step)
-            self.scalars({**self.losses, **(diagnostics.log(step) if diagnostics and self.losses else {})}, step)
+            self.scalars({**self.losses, **(self.volatility(step) if self.losses else {})}, step)
             self.losses = {}
         if logged or now - self.line[0] >= self.LINE_EVERY_S:
             seconds, steps, updates = max(now - self.line[0], 1e-9), step - self.line[1], self.updates - self.line[2]
@@ -1305,6 +1274,23 @@ class Run:
             print(f"[{phase} {step}/{total}] {rates['charts/updates_per_s']:.1f} updates/s  "
                   f"{rates['charts/env_steps_per_s']:.1f} env steps/s  ETA {eta}", flush=True)
             self.line = (now, step, self.updates)
+
+    def volatility(self, step: int) -> dict[str, float]:
+        """--diagnostics: the Q-update volatility now, a row of diagnostics.csv and a scalar (none before an update)."""
+        state = self.state
+        if not (self.args.diagnostics and state["volatility_updates"]):
+            return {}
+        volatility = float((state["volatility_ema"] / (1 - self.VOLATILITY_BETA ** state["volatility_updates"])).sqrt())
+        state["diagnostics_rows"].append({"step": step, "q_volatility": volatility})
+        write_csv(self.run_dir / "diagnostics.csv", ["step", "q_volatility"], state["diagnostics_rows"])
+        return {"diagnostics/q_volatility": volatility}
+
+    def snapshot(self, step: int) -> None:
+        """--diagnostics: actor and critic at online step t (Q_t, pi_t of SQOR / SQOG in plots/diagnostics.py)."""
+        if self.args.diagnostics and step % self.args.snapshot_every == 0 and step <= self.args.snapshot_until:
+            (self.run_dir / "diagnostics").mkdir(exist_ok=True)
+            write_atomic({"step": step, "actor": self.agent.actor.state_dict(), "critic": self.agent.critic.state_dict()},
+                         self.run_dir / "diagnostics" / f"step_{step}.pt")
 
     def safe_point(self, phase: str, step: int) -> None:
         """checkpoint.pt every --checkpoint-every steps (online: at the episode end past it); on a signal, and exit."""
@@ -1343,75 +1329,28 @@ class Run:
         self.handlers = {}
 
 
-class CriticDiagnostics:
-    """--diagnostics (thesis §3.3), online: what only the loop sees, the Q-update volatility on an update's own batch,
-    sqrt(m_t / (1 - 0.9^t)), m_t = 0.9 m_(t-1) + 0.1 mean_batch (Q_(t+1) - Q_t)^2 (Q: the ensemble mean), to
-    TensorBoard and diagnostics.csv every --log-every steps; and actor and critic snapshots, from which
-    plots/diagnostics.py computes SQOR / SQOG and the critic shift. No random draw or host sync per update."""
-
-    BETA = 0.9
-
-    def __init__(self, args: Args, run_dir: Path, state: dict, device: torch.device):
-        self.args, self.run_dir, self.state = args, run_dir, state  # kept in the run's state, so that it resumes
-        state["volatility_ema"] = state.get("volatility_ema", torch.zeros(())).to(device)
-        state.setdefault("volatility_updates", 0)
-        state.setdefault("diagnostics_rows", [])  # rewritten whole, as evals.csv: a resume repeats no row
-
-    @torch.no_grad()
-    def before(self, agent: Agent, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        return agent.critic(batch["obs"], batch["actions"]).mean(0)  # [B]
-
-    @torch.no_grad()
-    def after(self, agent: Agent, batch: dict[str, torch.Tensor], q_before: torch.Tensor) -> None:
-        change = (agent.critic(batch["obs"], batch["actions"]).mean(0) - q_before).pow(2).mean()
-        self.state["volatility_ema"].mul_(self.BETA).add_((1 - self.BETA) * change)
-        self.state["volatility_updates"] += 1
-
-    def log(self, step: int) -> dict[str, float]:
-        """The volatility now: a row of diagnostics.csv, and a scalar for the logger (none before an update)."""
-        updates, rows = self.state["volatility_updates"], self.state["diagnostics_rows"]
-        if not updates:
-            return {}
-        volatility = float((self.state["volatility_ema"] / (1 - self.BETA ** updates)).sqrt())
-        rows.append({"step": step, "q_volatility": volatility})
-        write_csv(self.run_dir / "diagnostics.csv", ["step", "q_volatility"], rows)
-        return {"diagnostics/q_volatility": volatility}
-
-    def snapshot(self, agent: Agent, step: int) -> None:
-        """Actor and critic at online step t (Q_t, pi_t of SQOR / SQOG), on the --snapshot-every schedule."""
-        if step % self.args.snapshot_every == 0 and step <= self.args.snapshot_until:
-            (self.run_dir / "diagnostics").mkdir(exist_ok=True)
-            write_atomic({"step": step, "actor": agent.actor.state_dict(), "critic": agent.critic.state_dict()},
-                         self.run_dir / "diagnostics" / f"step_{step}.pt")
-
-
-def critic_shift_and_diagnostics(args: Args, agent: Agent, run_dir: Path, state: dict, act_dim: int,
-                                 device: torch.device) -> tuple[tuple | None, CriticDiagnostics | None]:
-    """Eq. 3.5's penalty terms (Q_off frozen, the fixed actions) with --critic-shift-alpha > 0, and the --diagnostics
-    logger; None for each that is off."""
-    critic_shift = None
-    if args.critic_shift_alpha > 0:
-        critic_shift = (frozen_critic(agent, Path(args.load_offline or run_dir / "offline.pt"), device),
-                        fixed_shift_actions(args.critic_shift_actions, act_dim, args.seed, device))
-    return critic_shift, CriticDiagnostics(args, run_dir, state, device) if args.diagnostics else None
-
-
-def diagnosed(diagnostics: CriticDiagnostics | None, update, agent: Agent, batch: dict[str, torch.Tensor], *rest,
-              **keywords):
-    """update(agent, batch, *rest, **keywords), and with --diagnostics the Q-update volatility it causes on its batch."""
-    q_before = diagnostics.before(agent, batch) if diagnostics else None
+def diagnosed(run: Run, update, agent: Agent, batch: dict[str, torch.Tensor], *rest, **keywords):
+    """update(agent, batch, *rest, **keywords), and with --diagnostics (thesis §3.3) the Q-update volatility it causes
+    on its own batch, what only the loop sees: m_t = 0.9 m_(t-1) + 0.1 mean_batch (Q_(t+1) - Q_t)^2 (Q: the ensemble
+    mean), in the run's state (it resumes) and logged as sqrt(m_t / (1 - 0.9^t)). No random draw or host sync."""
+    if not run.args.diagnostics:
+        return update(agent, batch, *rest, **keywords)
+    with torch.no_grad():
+        q_before = agent.critic(batch["obs"], batch["actions"]).mean(0)  # [B]
     losses = update(agent, batch, *rest, **keywords)
-    if diagnostics:
-        diagnostics.after(agent, batch, q_before)
+    with torch.no_grad():
+        change = (agent.critic(batch["obs"], batch["actions"]).mean(0) - q_before).pow(2).mean()
+        run.state["volatility_ema"].mul_(run.VOLATILITY_BETA).add_((1 - run.VOLATILITY_BETA) * change)
+    run.state["volatility_updates"] += 1
     return losses
 
 
 if __name__ == "__main__":
     try:
         main(resolve_args())
-    except NonFiniteLoss as diverged:  # not bad input, a run that diverged: one line, with where to go on from
-        print(f"error: {diverged}", file=sys.stderr)
-        raise SystemExit(1)
+    except (data.DatasetError, NonFiniteLoss) as e:  # a missing or malformed dataset (bad input: 2), a diverged run (1)
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2 if isinstance(e, data.DatasetError) else 1)
     except KeyboardInterrupt:  # Ctrl-C before the run started, or twice: stopped with no checkpoint written now
         print("error: interrupted (Ctrl-C); --resume continues from the last checkpoint, if any", file=sys.stderr)
         raise SystemExit(130)

@@ -231,10 +231,14 @@ def test_a_checkpoint_says_what_wrote_it(pretrained, tmp_path):
     shutil.copy(pretrained / "checkpoint.pt", other)  # cql.py's checkpoint in a run directory of anchor.py
     (other / "config.json").write_text(json.dumps({**config, **{k: v for k, v in dataclasses.asdict(
         anchor.preset("pointmaze-umaze")).items() if k not in config}, "algo": "anchor", "run_dir": str(other)}))
-    refused(lambda: anchor.main(anchor.resolve_args(["--resume", str(other)])), "a checkpoint of cql.py, not of anchor.py")
+    refused(lambda: anchor.main(anchor.resolve_args(["--resume", str(other)])),
+            "another run's checkpoint than its folder's config.json says (algo: checkpoint 'cql', config.json 'anchor')")
     (pretrained / "config.json").write_text(json.dumps({**config, "num_critics": 4}))  # config.json edited
     refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])),
-            "another run's checkpoint than its folder's config.json says (num_critics: checkpoint 3, config.json 4)")
+            "checkpoint.pt does not fit this run: num_critics: checkpoint 3, this run 4 (pass the matching flags)")
+    (pretrained / "config.json").write_text(json.dumps({**config, "alpha_on": 1.5}))
+    refused(lambda: cql.main(cql.resolve_args(["--resume", str(pretrained)])),
+            "another run's checkpoint than its folder's config.json says (alpha_on: checkpoint 5.0, config.json 1.5)")
 
 
 class RunsCode:
@@ -315,7 +319,7 @@ def test_resume_never_restarts_a_run_over_its_results(pointmaze_data, tmp_path):
 @pytest.mark.parametrize("edit,says", [({"threads": "two"}, "Error parsing --threads"),
                                        ({"seed": 0.5}, "Error parsing --seed"),
                                        ({"eval_starts": "sideways"}, "invalid choice 'sideways' for argument '--eval-starts'"),
-                                       ({"critic_hidden": 16}, "critic_hidden: checkpoint [16, 16], config.json [16]"),
+                                       ({"critic_hidden": 16}, "critic_hidden: checkpoint [16, 16], this run [16]"),
                                        ({"eval_episodes": 3}, "eval_episodes: checkpoint 1, config.json 3")])
 def test_a_hand_edited_config_is_refused(pretrained, edit, says, capsys):
     """A wrong type gets tyro's own message, the file named below it; a value that parses but is not the run's is
@@ -529,7 +533,7 @@ def test_messages_name_the_close_task_and_take_one_line(tmp_path, monkeypatch, c
     assert "\n" not in str(err.value)
     monkeypatch.setattr(data, "load_dataset", lambda *a, **k: pytest.fail("the dataset was loaded before the refusal"))
     refused(lambda: cql.main(tiny_args(cql, tmp_path, env="pen-binary", maze_start=(1, 1))), "task 'pen-binary' has no maze")
-    refused(lambda: cql.main(dataclasses.replace(tiny_args(cql, tmp_path), device="mps")), "not a torch device this project runs on")
+    refused(lambda: cql.main(dataclasses.replace(tiny_args(cql, tmp_path), device="mps")), "not a device here (auto, cpu or cuda:N")
 
 
 @pytest.mark.parametrize("algo", ["cql", "sac", "iql"])

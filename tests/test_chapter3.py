@@ -7,6 +7,7 @@ import importlib
 import math
 import shutil
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -54,13 +55,18 @@ def test_layernorm_flags_remove_the_norms_and_are_part_of_the_architecture(tmp_p
     path = tmp_path / "offline.pt"
     torch.save({"agent": {"temperature_param": None}, "algo": "cql",
                 "architecture": cql.architecture(tiny_agent()[0], 4, 2)}, path)
+    def load(expected):  # restore_or_start refuses before it makes the run directory
+        checkpoint = cql.load_offline_checkpoint(str(path), cql.STARTS_FROM)
+        cql.restore_or_start(dataclasses.replace(args, load_offline=str(path)), tmp_path / "run", None, None,
+                             checkpoint, expected, torch.device("cpu"))
+
     with pytest.raises(SystemExit, match="critic_layernorm: checkpoint True, this run False"):
-        cql.check_architecture(cql.load_offline_checkpoint(str(path), cql.STARTS_FROM), str(path), arch)
+        load(arch)
     old = {k: v for k, v in cql.architecture(tiny_agent()[0], 4, 2).items() if not k.endswith("layernorm")}
     torch.save({"agent": {"temperature_param": None}, "algo": "cql", "architecture": old}, path)
     with pytest.raises(SystemExit, match="critic_layernorm: checkpoint None, this run True"):
-        cql.check_architecture(cql.load_offline_checkpoint(str(path), cql.STARTS_FROM), str(path),
-                               cql.architecture(tiny_agent()[0], 4, 2))
+        load(cql.architecture(tiny_agent()[0], 4, 2))
+    assert not (tmp_path / "run").exists()
 
 
 def test_online_learning_rates_leave_the_offline_phase_alone(pointmaze_data, tmp_path):
@@ -128,38 +134,35 @@ def test_the_penalty_changes_a_run_and_is_logged(pointmaze_data, tmp_path):
 
 
 # ---- diagnostics ----
-class ScalarSink:
-    def __init__(self):
-        self.logged = []
-
-    def scalars(self, values, step):
-        self.logged.append((step, dict(values)))
-
-
 def test_volatility_is_zero_for_a_still_critic_and_matches_a_hand_computation(tmp_path):
-    args, agent = tiny_agent()
-    state = {}
-    d = cql.CriticDiagnostics(args, tmp_path, state, torch.device("cpu"))
+    args, agent = tiny_agent(diagnostics=True)
+    # the part of a Run that diagnosed and Run.volatility use
+    run = types.SimpleNamespace(args=args, run_dir=tmp_path, VOLATILITY_BETA=cql.Run.VOLATILITY_BETA,
+                                state=dict(volatility_ema=torch.zeros(()), volatility_updates=0, diagnostics_rows=[]))
     batch = toy_batch(4, 2, 16)
-    sink = ScalarSink()
-    d.after(agent, batch, d.before(agent, batch))
-    sink.scalars(d.log(1), 1)
-    assert sink.logged[-1][1]["diagnostics/q_volatility"] == 0.0
-    changes = []
-    for c in (0.5, -2.0):  # shift every member's output by c: the ensemble-mean Q moves by exactly c
-        before = d.before(agent, batch)
-        with torch.no_grad():
-            agent.critic.head.bias.add_(c)
-        d.after(agent, batch, before)
-        changes.append(c * c)
-    sink.scalars(d.log(3), 3)
+
+    def shift_by(c):  # an update that moves every member's output by c: the ensemble-mean Q moves by exactly c
+        def update(agent, batch):
+            with torch.no_grad():
+                agent.critic.head.bias.add_(c)
+            return {}
+        return update
+
+    assert cql.Run.volatility(run, 0) == {}  # none before an update
+    cql.diagnosed(run, shift_by(0.0), agent, batch)
+    assert cql.Run.volatility(run, 1) == {"diagnostics/q_volatility": 0.0}
+    for c in (0.5, -2.0):
+        cql.diagnosed(run, shift_by(c), agent, batch)
     m = 0.0
-    for change in [0.0] + changes:
+    for change in (0.0, 0.25, 4.0):
         m = 0.9 * m + 0.1 * change
-    expected = math.sqrt(m / (1 - 0.9 ** 3))
-    assert sink.logged[-1][1]["diagnostics/q_volatility"] == pytest.approx(expected, rel=1e-5)
-    assert (tmp_path / "diagnostics.csv").read_text().splitlines()[0] == "step,q_volatility"
-    assert state["volatility_updates"] == 3  # kept in the run's state: a resumed run continues the EMA
+    logged = cql.Run.volatility(run, 3)["diagnostics/q_volatility"]
+    assert logged == pytest.approx(math.sqrt(m / (1 - 0.9 ** 3)), rel=1e-5)
+    assert (tmp_path / "diagnostics.csv").read_text().splitlines() == ["step,q_volatility", "1,0.0", f"3,{logged}"]
+    assert run.state["volatility_updates"] == 3  # kept in the run's state: a resumed run continues the EMA
+    run.args = dataclasses.replace(args, diagnostics=False)  # off: the update alone, nothing logged
+    cql.diagnosed(run, shift_by(1.0), agent, batch)
+    assert run.state["volatility_updates"] == 3 and cql.Run.volatility(run, 4) == {}
 
 
 def test_sqor_and_sqog_on_hand_built_critics():

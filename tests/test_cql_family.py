@@ -90,10 +90,10 @@ def test_the_reading_part_fits_two_columns_of_a_side_by_side_diff():
             assert bookkeeping not in main, (algo, bookkeeping)
         # issue 67's budget for what a student reads (the method moved up): cql.py's in 740 lines, anchor.py's in 810
         assert len(reading) <= {"cql": 740, "anchor": 810}.get(algo, len(reading)), (algo, len(reading))
-        # and the bookkeeping below the banner may not grow back: issue 67 cut it from 829 lines to 608-610 (its goal
-        # is 450); wsrl.py's and porl.py's own check_flags are longer, sac.py lacks what an offline phase needs
+        # and the bookkeeping below the banner may not grow back: issue 67 cut it from 829 lines to 533-549 (its goal
+        # is 450); wsrl.py's own check_flags is longer, sac.py lacks what an offline phase needs
         appendix = text[text.index("# ---- run bookkeeping ----"):].splitlines()
-        assert len(appendix) <= 610, (algo, len(appendix))
+        assert len(appendix) <= 549, (algo, len(appendix))
 
 
 def origin(algo, name, defined):
@@ -220,7 +220,7 @@ def test_a_refused_start_leaves_no_run_directory(pointmaze_data, tmp_path, algo,
             "missing-offline-checkpoint": dict(load_offline=str(tmp_path / "nope.pt")),
         })
     for name, overrides in bad_starts.items():
-        with pytest.raises(SystemExit) as err:
+        with pytest.raises((SystemExit, data.DatasetError)) as err:  # the command line: a one-line error for each
             module.main(tiny_args(module, tmp_path, name, **overrides))
         assert str(err.value), name
         assert not (tmp_path / name).exists(), f"{name}: {err.value}"

@@ -118,9 +118,9 @@ def test_an_empty_hidden_size_list_is_refused(algo, tmp_path, capsys, no_dataset
 @pytest.mark.parametrize("algo", ALGO_FILES)
 def test_a_device_that_is_not_there_is_refused_before_the_dataset(algo, tmp_path, capsys, no_dataset):
     module = importlib.import_module(algo)
-    devices = {"nonsense": "not a torch device"}
+    devices = {"nonsense": "not a device here"}
     if not torch.cuda.is_available():
-        devices["cuda"] = "no CUDA device"
+        devices["cuda"] = "torch sees no CUDA device(s)"
     for device, says in devices.items():
         with pytest.raises(SystemExit) as refused:
             extra = {"wsrl": dict(online_batch_size=64), "porl": dict(presample_steps=60)}.get(algo, {})
@@ -179,8 +179,8 @@ def test_checkpoints_and_run_directories_are_checked_for_what_they_are(pointmaze
     assert not any((tmp_path / name).exists() for name in "abcde")
     # --resume of another file's run directory names the file that wrote it
     for module in (iql, anchor):
-        with pytest.raises(SystemExit, match=f"no config.json there that a run of {module.ALGO}.py wrote \\(a run of "
-                                             f"cql.py: continue it with python algos/cql.py --resume {source}\\)"):
+        with pytest.raises(SystemExit, match=f"no config.json there that a run of {module.ALGO}.py wrote \\(its algo: "
+                                             "cql\\)$"):
             module.resolve_args(["--resume", str(source)])
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "config.json").write_text("{not json")

@@ -217,3 +217,10 @@ def test_resume_refuses_a_flag_newer_than_the_runs_config(tmp_path):
     assert cql.resolve_args(["--resume", str(run)]).eval_starts == "fixed"
     with pytest.raises(SystemExit, match=r"--eval-starts both \(the run's: fixed\) cannot apply"):
         cql.resolve_args(["--resume", str(run), "--eval-starts", "both"])
+
+
+def test_a_missing_dataset_is_one_line_on_the_command_line(tmp_path):
+    """main raises data.DatasetError; the command line turns it into one line and exit status 2, as any refusal."""
+    done = run_cli(ALGOS / "cql.py", "--dataset", tmp_path / "nope.hdf5", "--run-dir", tmp_path / "run")
+    one_line_refusal(done, "nope.hdf5' for task 'pointmaze-umaze' does not exist")
+    assert not (tmp_path / "run").exists()
