@@ -1052,8 +1052,9 @@ def read_checkpoint(path: Path | str, flag: str) -> dict:
         refuse(f"{flag} {path}: " + (f"holds a pickled object, not only tensors and plain values ({unsafe[0]}): not "
                "loaded, as unpickling it could run code" if unsafe else
                f"not a checkpoint this torch can read ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"))
-    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("agent"), dict):
-        refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
+    if not isinstance(checkpoint, dict) or not all(isinstance(checkpoint.get(k), dict)
+                                                   for k in ("agent", "architecture")):
+        refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' or no 'architecture' entry)")
     bad = [f"{name}.{k}" for name, weights in checkpoint["agent"].items() for k, v in  # optimisers' moments not read
            (weights.items() if isinstance(weights, dict) else [("", weights)]) if torch.is_tensor(v)
            and v.is_floating_point() and not torch.isfinite(v).all()]
@@ -1068,7 +1069,7 @@ def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> d
     if not path:
         return None
     checkpoint = read_checkpoint(path, "--load-offline")
-    if "architecture" not in checkpoint or checkpoint.get("algo") not in starts_from:
+    if checkpoint.get("algo") not in starts_from:
         made_by = f"{checkpoint['algo']}.py" if "algo" in checkpoint else "an older version of algos/"
         refuse(f"--load-offline {path}: pretrained by {made_by}, but {ALGO}.py starts from the pretraining of "
                f"{' or '.join(f'{a}.py' for a in starts_from)}")

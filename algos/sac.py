@@ -825,8 +825,9 @@ def read_checkpoint(path: Path | str, flag: str) -> dict:
         refuse(f"{flag} {path}: " + (f"holds a pickled object, not only tensors and plain values ({unsafe[0]}): not "
                "loaded, as unpickling it could run code" if unsafe else
                f"not a checkpoint this torch can read ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"))
-    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("agent"), dict):
-        refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' entry)")
+    if not isinstance(checkpoint, dict) or not all(isinstance(checkpoint.get(k), dict)
+                                                   for k in ("agent", "architecture")):
+        refuse(f"{flag} {path}: not a checkpoint of algos/ (no 'agent' or no 'architecture' entry)")
     bad = [f"{name}.{k}" for name, weights in checkpoint["agent"].items() for k, v in  # optimisers' moments not read
            (weights.items() if isinstance(weights, dict) else [("", weights)]) if torch.is_tensor(v)
            and v.is_floating_point() and not torch.isfinite(v).all()]

@@ -168,6 +168,9 @@ def test_checkpoints_and_run_directories_are_checked_for_what_they_are(pointmaze
     torch.save([1, 2, 3], not_a_checkpoint)
     with pytest.raises(SystemExit, match="not a checkpoint of algos/"):
         anchor.main(tiny_args(anchor, tmp_path, "b", load_offline=str(not_a_checkpoint)))
+    torch.save({"agent": {}}, not_a_checkpoint)  # a hand-made one: nothing says what it fits
+    with pytest.raises(SystemExit, match="not a checkpoint of algos/ \\(no 'agent' or no 'architecture' entry\\)"):
+        cql.read_checkpoint(not_a_checkpoint, "--resume")
     # another algorithm's pretraining: refused by the files that cannot use it, naming those that can
     with pytest.raises(SystemExit, match=r"pretrained by cql.py, but iql.py starts from the pretraining of iql.py"):
         iql.main(tiny_args(iql, tmp_path, "c", load_offline=str(offline)))
