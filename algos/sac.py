@@ -871,8 +871,8 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
         refuse(f"--run-dir {run_dir}: another run started there meanwhile ({held[0]}); pass a fresh --run-dir")
     else:
         write_atomic(json.dumps({"algo": ALGO, **dataclasses.asdict(args)}, indent=2), run_dir / "config.json")
-    if args.resume and not state.get("finished") and (config := json.loads((run_dir / "config.json").read_text()))[
-            "online_steps"] != args.online_steps:
+    config = json.loads((run_dir / "config.json").read_text()) if args.resume else {}
+    if args.resume and not state.get("finished") and config["online_steps"] != args.online_steps:  # lengthened
         if args.online_steps < (reached := state["step"] if state["phase"] != "offline" else 0):
             refuse(f"--resume {run_dir} --online-steps {args.online_steps}: below the online step it reached ({reached})")
         write_atomic(json.dumps({**config, "online_steps": args.online_steps}, indent=2), run_dir / "config.json")
