@@ -871,14 +871,13 @@ def torch_device(args: Args) -> torch.device:
 
 def busy_cores(seconds: float = 0.2) -> float:
     """How many cores the machine's other processes keep busy over a moment (Linux's /proc/stat; 0 elsewhere)."""
-    def jiffies() -> tuple[int, int]:  # (all, busy): user nice system idle iowait irq softirq steal
-        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
-        return sum(fields), fields[0] + fields[1] + fields[2] + fields[5] + fields[6]
-    try:
-        before, _, after = jiffies(), time.sleep(seconds), jiffies()
+    try:  # its first line, a moment apart: user nice system idle iowait irq softirq steal
+        before = np.array(Path("/proc/stat").read_text().split()[1:9], float)
+        time.sleep(seconds)
+        spent = np.array(Path("/proc/stat").read_text().split()[1:9], float) - before
+        return (os.cpu_count() or 1) * spent[[0, 1, 2, 5, 6]].sum() / max(spent.sum(), 1)
     except (OSError, ValueError, IndexError):
         return 0.0
-    return (os.cpu_count() or 1) * (after[1] - before[1]) / max(after[0] - before[0], 1)
 
 
 def keep_freed_memory() -> None:
@@ -1194,7 +1193,10 @@ class Run:
         logged, now = step % self.args.log_every == 0 or (phase == "offline" and step == total), time.time()
         if logged:
             self.check_finite(phase, step)
-            self.scalars({**self.losses, **(self.volatility(step) if self.losses else {})}, step)
+            self.scalars(self.losses, step)
+            if (volatility := self.losses.get("diagnostics/q_volatility")) is not None:  # --diagnostics (diagnosed)
+                self.state["diagnostics_rows"].append({"step": step, "q_volatility": float(volatility)})
+                write_csv(self.run_dir / "diagnostics.csv", ["step", "q_volatility"], self.state["diagnostics_rows"])
             self.losses = {}
         if logged or now - self.line[0] >= self.LINE_EVERY_S:
             seconds, steps, updates = max(now - self.line[0], 1e-9), step - self.line[1], self.updates - self.line[2]
@@ -1206,16 +1208,6 @@ class Run:
             print(f"[{phase} {step}/{total}] {rates['charts/updates_per_s']:.1f} updates/s  "
                   f"{rates['charts/env_steps_per_s']:.1f} env steps/s  ETA {eta}", flush=True)
             self.line = (now, step, self.updates)
-
-    def volatility(self, step: int) -> dict[str, float]:
-        """--diagnostics: the Q-update volatility now, a row of diagnostics.csv and a scalar (none before an update)."""
-        state = self.state
-        if not (self.args.diagnostics and state["volatility_updates"]):
-            return {}
-        volatility = float((state["volatility_ema"] / (1 - self.VOLATILITY_BETA ** state["volatility_updates"])).sqrt())
-        state["diagnostics_rows"].append({"step": step, "q_volatility": volatility})
-        write_csv(self.run_dir / "diagnostics.csv", ["step", "q_volatility"], state["diagnostics_rows"])
-        return {"diagnostics/q_volatility": volatility}
 
     def snapshot(self, step: int) -> None:
         """--diagnostics: actor and critic at online step t (Q_t, pi_t of SQOR / SQOG in plots/diagnostics.py)."""
@@ -1264,17 +1256,20 @@ class Run:
 def diagnosed(run: Run, update, agent: Agent, batch: dict[str, torch.Tensor], *rest, **keywords):
     """update(agent, batch, *rest, **keywords), and with --diagnostics (thesis §3.3) the Q-update volatility it causes
     on its own batch, what only the loop sees: m_t = 0.9 m_(t-1) + 0.1 mean_batch (Q_(t+1) - Q_t)^2 (Q: the ensemble
-    mean), in the run's state (it resumes) and logged as sqrt(m_t / (1 - 0.9^t)). No random draw or host sync."""
+    mean), in the run's state (it resumes), returned with the losses as sqrt(m_t / (1 - 0.9^t)) for Run.log to write
+    to diagnostics.csv. No random draw or host sync."""
     if not run.args.diagnostics:
         return update(agent, batch, *rest, **keywords)
     with torch.no_grad():
         q_before = agent.critic(batch["obs"], batch["actions"]).mean(0)  # [B]
     losses = update(agent, batch, *rest, **keywords)
+    state, beta = run.state, run.VOLATILITY_BETA
     with torch.no_grad():
         change = (agent.critic(batch["obs"], batch["actions"]).mean(0) - q_before).pow(2).mean()
-        run.state["volatility_ema"].mul_(run.VOLATILITY_BETA).add_((1 - run.VOLATILITY_BETA) * change)
-    run.state["volatility_updates"] += 1
-    return losses
+        state["volatility_ema"].mul_(beta).add_((1 - beta) * change)
+    state["volatility_updates"] += 1
+    volatility = (state["volatility_ema"] / (1 - beta ** state["volatility_updates"])).sqrt()
+    return {**losses, "diagnostics/q_volatility": volatility}
 
 
 if __name__ == "__main__":

@@ -134,35 +134,32 @@ def test_the_penalty_changes_a_run_and_is_logged(pointmaze_data, tmp_path):
 
 
 # ---- diagnostics ----
-def test_volatility_is_zero_for_a_still_critic_and_matches_a_hand_computation(tmp_path):
+def test_volatility_is_zero_for_a_still_critic_and_matches_a_hand_computation():
     args, agent = tiny_agent(diagnostics=True)
-    # the part of a Run that diagnosed and Run.volatility use
-    run = types.SimpleNamespace(args=args, run_dir=tmp_path, VOLATILITY_BETA=cql.Run.VOLATILITY_BETA,
-                                state=dict(volatility_ema=torch.zeros(()), volatility_updates=0, diagnostics_rows=[]))
+    # the part of a Run that diagnosed uses
+    run = types.SimpleNamespace(args=args, VOLATILITY_BETA=cql.Run.VOLATILITY_BETA,
+                                state=dict(volatility_ema=torch.zeros(()), volatility_updates=0))
     batch = toy_batch(4, 2, 16)
 
     def shift_by(c):  # an update that moves every member's output by c: the ensemble-mean Q moves by exactly c
         def update(agent, batch):
             with torch.no_grad():
                 agent.critic.head.bias.add_(c)
-            return {}
+            return {"losses/critic": torch.zeros(())}
         return update
 
-    assert cql.Run.volatility(run, 0) == {}  # none before an update
-    cql.diagnosed(run, shift_by(0.0), agent, batch)
-    assert cql.Run.volatility(run, 1) == {"diagnostics/q_volatility": 0.0}
+    losses = cql.diagnosed(run, shift_by(0.0), agent, batch)
+    assert list(losses) == ["losses/critic", "diagnostics/q_volatility"] and float(losses["diagnostics/q_volatility"]) == 0
     for c in (0.5, -2.0):
-        cql.diagnosed(run, shift_by(c), agent, batch)
+        losses = cql.diagnosed(run, shift_by(c), agent, batch)
     m = 0.0
     for change in (0.0, 0.25, 4.0):
         m = 0.9 * m + 0.1 * change
-    logged = cql.Run.volatility(run, 3)["diagnostics/q_volatility"]
-    assert logged == pytest.approx(math.sqrt(m / (1 - 0.9 ** 3)), rel=1e-5)
-    assert (tmp_path / "diagnostics.csv").read_text().splitlines() == ["step,q_volatility", "1,0.0", f"3,{logged}"]
+    assert float(losses["diagnostics/q_volatility"]) == pytest.approx(math.sqrt(m / (1 - 0.9 ** 3)), rel=1e-5)
     assert run.state["volatility_updates"] == 3  # kept in the run's state: a resumed run continues the EMA
     run.args = dataclasses.replace(args, diagnostics=False)  # off: the update alone, nothing logged
-    cql.diagnosed(run, shift_by(1.0), agent, batch)
-    assert run.state["volatility_updates"] == 3 and cql.Run.volatility(run, 4) == {}
+    assert list(cql.diagnosed(run, shift_by(1.0), agent, batch)) == ["losses/critic"]
+    assert run.state["volatility_updates"] == 3
 
 
 def test_sqor_and_sqog_on_hand_built_critics():
