@@ -770,9 +770,8 @@ def main(args: Args) -> Path:
 
 
 # ---- run bookkeeping ----
-# Not the method, and byte for byte the same in every file that has it (algos/README.md lists each file's own): the
-# checks of the flags, the run directory, resume, checkpoints, signals and logging that main reaches through a few
-# calls and Run (Python looks names up when main runs). Their imports:
+# Not the method, byte for byte the same in every file (algos/README.md lists each file's own): flag checks, the run
+# directory, resume, checkpoints, signals and logging, reached from main through a few calls and Run. Their imports:
 import csv, ctypes, fcntl, io, json, re, signal, time, typing, zipfile  # noqa: E401, E402
 from typing import NoReturn  # noqa: E402
 
@@ -939,9 +938,8 @@ def compiled(update: typing.Callable, args: Args) -> typing.Callable:
 
 
 def write_atomic(content: bytes | str | dict, path: Path) -> None:
-    """A temporary file renamed over path: a kill or a full disk leaves the last complete file (a dict is torch.save-d
-    through memory, so that a full disk is the OS's own "No space left on device")."""
-    if isinstance(content, dict):
+    """A temporary file renamed over path: a kill or a full disk leaves the last complete file."""
+    if isinstance(content, dict):  # torch.save-d through memory: a full disk is the OS's "No space left on device"
         torch.save(content, buffer := io.BytesIO())
         content = buffer.getvalue()
     tmp = path.with_suffix(".tmp")
@@ -1065,9 +1063,8 @@ def load_offline_checkpoint(path: str | None, starts_from: tuple[str, ...]) -> d
 
 def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: ReplayBuffer,
                      offline_checkpoint: dict | None, expected: dict, device: torch.device) -> dict | None:
-    """The run's state: an interrupted run's from its checkpoint.pt (the run's own), else a fresh one (from the
-    --load-offline agent if any); None when the run had finished. --resume --online-steps lengthens an unfinished run.
-    The directory is made only now (a --resume's is locked already): a refused start leaves none behind."""
+    """The run's state: from its own checkpoint.pt, else fresh (from the --load-offline agent if any); None: it had
+    finished. --resume --online-steps lengthens a run. The directory is made only now: a refused start leaves none."""
     path = run_dir / "checkpoint.pt"
     checkpoint = read_checkpoint(path, "--resume") if args.resume and path.exists() else None
     for loaded, flag in ((offline_checkpoint, f"--load-offline {getattr(args, 'load_offline', None)}"),  # sac.py: none
@@ -1114,11 +1111,10 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
 
 
 class Run:
-    """What main calls of the bookkeeping: Run(...) starts or resumes the run (state None: it had finished); it writes
-    TensorBoard (W&B with --track), evals.csv and the progress line. A non-finite loss stops it, read from flags on the
-    device at each --log-every line and save (no host sync per update). SIGTERM (Slurm's preemption), SIGUSR1 and
-    SIGINT stop it at the next safe point (offline: after an update; online: at an episode's end, as an env's state is
-    not saved) with checkpoint.pt written and exit status 128 + signal."""
+    """Run(...) starts or resumes the run (state None: it had finished) and writes TensorBoard (W&B with --track),
+    evals.csv and the progress line. A non-finite loss stops it, read from device flags at each log and save.
+    SIGTERM (Slurm's preemption), SIGUSR1 and SIGINT stop it at the next safe point (offline: after an update; online:
+    at an episode's end, an env's state not being saved) with checkpoint.pt written, exit status 128 + signal."""
 
     LINE_EVERY_S = 30.0  # a progress line at least this often, so that a slow run is told from a hung one
     VOLATILITY_BETA = 0.9  # --diagnostics: the decay of the Q-update volatility's EMA (diagnosed)
@@ -1156,10 +1152,6 @@ class Run:
         self.received = None  # the signal to stop at
         self.handlers = {s: signal.signal(s, self.stop_requested) for s in (signal.SIGTERM, signal.SIGUSR1,
                                                                              signal.SIGINT)}
-        if args.diagnostics:  # the volatility's EMA and rows (diagnostics.csv is rewritten whole, as evals.csv)
-            self.state.update(volatility_ema=self.state.get("volatility_ema", torch.zeros(())).to(device),
-                              volatility_updates=self.state.get("volatility_updates", 0),
-                              diagnostics_rows=self.state.get("diagnostics_rows", []))
 
     def stop_requested(self, signum: int, frame) -> None:
         if signum == signal.SIGINT and self.received == signal.SIGINT:  # a second Ctrl-C: at once, no checkpoint
@@ -1228,7 +1220,7 @@ class Run:
             self.check_finite(phase, step)
             self.scalars(self.losses, step)
             if (volatility := self.losses.get("diagnostics/q_volatility")) is not None:  # --diagnostics (diagnosed)
-                self.state["diagnostics_rows"].append({"step": step, "q_volatility": float(volatility)})
+                self.state.setdefault("diagnostics_rows", []).append({"step": step, "q_volatility": float(volatility)})
                 write_csv(self.run_dir / "diagnostics.csv", ["step", "q_volatility"], self.state["diagnostics_rows"])
             self.losses = {}
         if logged or now - self.line[0] >= self.LINE_EVERY_S:
@@ -1287,10 +1279,9 @@ class Run:
 
 
 def diagnosed(run: Run, update, agent: Agent, batch: dict[str, torch.Tensor], *rest, **keywords):
-    """update(agent, batch, *rest, **keywords), and with --diagnostics (thesis §3.3) the Q-update volatility it causes
-    on its own batch, what only the loop sees: m_t = 0.9 m_(t-1) + 0.1 mean_batch (Q_(t+1) - Q_t)^2 (Q: the ensemble
-    mean), in the run's state (it resumes), returned with the losses as sqrt(m_t / (1 - 0.9^t)) for Run.log to write
-    to diagnostics.csv. No random draw or host sync."""
+    """update(...), and with --diagnostics (thesis §3.3) the Q-update volatility on its own batch, which only the loop
+    sees: m_t = 0.9 m_(t-1) + 0.1 mean_batch (Q_(t+1) - Q_t)^2 (Q: the ensemble mean), kept in the run's state and
+    returned with the losses as sqrt(m_t / (1 - 0.9^t)). No random draw or host sync."""
     if not run.args.diagnostics:
         return update(agent, batch, *rest, **keywords)
     with torch.no_grad():
@@ -1299,10 +1290,10 @@ def diagnosed(run: Run, update, agent: Agent, batch: dict[str, torch.Tensor], *r
     state, beta = run.state, run.VOLATILITY_BETA
     with torch.no_grad():
         change = (agent.critic(batch["obs"], batch["actions"]).mean(0) - q_before).pow(2).mean()
-        state["volatility_ema"].mul_(beta).add_((1 - beta) * change)
-    state["volatility_updates"] += 1
-    volatility = (state["volatility_ema"] / (1 - beta ** state["volatility_updates"])).sqrt()
-    return {**losses, "diagnostics/q_volatility": volatility}
+        ema = state["volatility_ema"] = state.get("volatility_ema", torch.zeros(())).to(change.device)  # resumes
+        ema.mul_(beta).add_((1 - beta) * change)
+    updates = state["volatility_updates"] = state.get("volatility_updates", 0) + 1
+    return {**losses, "diagnostics/q_volatility": (ema / (1 - beta ** updates)).sqrt()}
 
 
 if __name__ == "__main__":

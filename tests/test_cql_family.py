@@ -90,10 +90,10 @@ def test_the_reading_part_fits_two_columns_of_a_side_by_side_diff():
             assert bookkeeping not in main, (algo, bookkeeping)
         # issue 67's budget for what a student reads (the method moved up): cql.py's in 740 lines, anchor.py's in 810
         assert len(reading) <= {"cql": 740, "anchor": 810}.get(algo, len(reading)), (algo, len(reading))
-        # and the bookkeeping below the banner may not grow back: issue 67 cut it from 829 lines to 529-545 (its goal
+        # and the bookkeeping below the banner may not grow back: issue 67 cut it from 829 lines to 520-536 (its goal
         # is 450); wsrl.py's own check_flags is longer, sac.py lacks what an offline phase needs
         appendix = text[text.index("# ---- run bookkeeping ----"):].splitlines()
-        assert len(appendix) <= 545, (algo, len(appendix))
+        assert len(appendix) <= 536, (algo, len(appendix))
 
 
 def origin(algo, name, defined):

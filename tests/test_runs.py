@@ -111,9 +111,10 @@ def test_resume_takes_only_the_flags_it_can_honour(pointmaze_data, tmp_path, no_
 def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data, tmp_path, beside, algo, phase,
                                                                   signum, lengthen):
     """Signalled mid-phase, the run checkpoints at its next safe point and exits 128 + signal; resumed (and, online,
-    lengthened from 500 to 700 steps with --online-steps), it ends with the uninterrupted run's weights, bit for bit."""
+    lengthened from 500 to 700 steps with --online-steps), it ends with the uninterrupted run's weights, bit for bit.
+    ANCHOR's runs keep --diagnostics: the volatility's EMA resumes with the run, so diagnostics.csv is the same."""
     env = {**os.environ, "MINARI_DATASETS_PATH": str(pointmaze_data)}
-    long = ["--offline-steps", "600"] if phase == "offline" else []
+    long = ["--offline-steps", "600"] if phase == "offline" else ["--diagnostics"] if algo == "anchor" else []
     full = tmp_path / "full"
     uninterrupted = beside(_cli(algo, full, *long), env)
     stopped = tmp_path / "stopped"
@@ -135,6 +136,9 @@ def test_a_signal_checkpoints_and_the_resumed_run_is_the_same_run(pointmaze_data
     uninterrupted.finish()
     assert read_evals(stopped) == read_evals(full)
     assert_same_tensors(*[torch.load(run / "final.pt", weights_only=False)["agent"] for run in (full, stopped)])
+    if "--diagnostics" in long:
+        rows = (full / "diagnostics.csv").read_text()
+        assert rows.count("\n") > 10 and (stopped / "diagnostics.csv").read_text() == rows
 
 
 def test_a_signal_to_the_process_group_reaches_the_run_not_its_evaluation_workers(pointmaze_data, tmp_path):
