@@ -1099,10 +1099,10 @@ def restore_or_start(args: Args, run_dir: Path, agent: Agent, online_buffer: Rep
 
 
 class Run:
-    """Run(...) starts or resumes the run (state None: it had finished) and writes TensorBoard (W&B with --track),
-    evals.csv and the progress line. A non-finite loss stops it, read from device flags at each log and save.
-    SIGTERM (Slurm's preemption), SIGUSR1 and SIGINT stop it at the next safe point (offline: after an update; online:
-    at an episode's end, an env's state not being saved) with checkpoint.pt written, exit status 128 + signal."""
+    """Run(...) starts or resumes the run (state None: it had finished); it writes TensorBoard (W&B: --track), evals.csv
+    and the progress line. A non-finite loss stops it (flags on the device, read at each log and save: no host sync
+    per update). SIGTERM (Slurm's preemption), SIGUSR1 and SIGINT stop it at the next safe point (offline: after an
+    update; online: at an episode's end, an env's state not being saved), checkpoint.pt written, exit 128 + signal."""
 
     LINE_EVERY_S = 30.0  # a progress line at least this often, so that a slow run is told from a hung one
     VOLATILITY_BETA = 0.9  # --diagnostics: the decay of the Q-update volatility's EMA (diagnosed)
